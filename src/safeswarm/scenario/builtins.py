@@ -1,0 +1,59 @@
+"""Built-in scenarios, by name."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from safeswarm.scenario.spec import Arena, Drones, Obstacles, Pads, Pedestrians, Scenario
+
+
+def _static() -> Scenario:
+    # The paper's set-up: drones about 3 m from their pads, three obstacles in the way.
+    return Scenario(
+        name="static",
+        arena=Arena(size=(8.0, 8.0), ceiling=3.0),
+        drones=Drones(count=4, models=("cf2x_L250",), start_distance=(2.5, 3.5), mass_jitter=0.05),
+        pads=Pads(radius=0.15, height=0.1, motion=("static",)),
+        obstacles=Obstacles(cylinders=2, boxes=1),
+    )
+
+
+def _moving() -> Scenario:
+    return replace(
+        _static(),
+        name="moving",
+        pads=Pads(radius=0.15, height=0.1, motion=("linear", "circular"), speed=(0.1, 0.3), amplitude=(0.3, 0.5), min_separation=0.5),
+        time_limit=35.0,
+    )
+
+
+def _crowd() -> Scenario:
+    return Scenario(
+        name="crowd",
+        arena=Arena(size=(6.0, 6.0), ceiling=3.0),
+        drones=Drones(
+            count=8,
+            models=("cf2x_L250", "cf2x_P250", "cf2x_T350", "cf21B_500") * 2,
+            start_distance=(2.0, 3.0),
+            start_height=(2.1, 2.5),
+            mass_jitter=0.05,
+        ),
+        pads=Pads(radius=0.15, height=0.1, min_separation=0.5),
+        obstacles=Obstacles(cylinders=2, boxes=1, radius=(0.1, 0.2), half_size=(0.1, 0.2), clearance=0.25),
+        pedestrians=Pedestrians(count=12),
+        time_limit=35.0,
+    )
+
+
+def _single() -> Scenario:
+    # One drone, nothing in the way: the smallest task, for learning tests and first runs.
+    return Scenario(
+        name="single",
+        arena=Arena(size=(6.0, 6.0), ceiling=3.0),
+        drones=Drones(count=1, start_distance=(1.0, 2.0), start_height=(0.8, 1.2)),
+        obstacles=Obstacles(cylinders=0, boxes=0),
+        time_limit=20.0,
+    )
+
+
+BUILTINS = {"static": _static, "moving": _moving, "crowd": _crowd, "single": _single}

@@ -1,0 +1,94 @@
+"""Scenarios from YAML files and plain dicts, with every field checked by name and type."""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from safeswarm.errors import SafeSwarmError
+from safeswarm.scenario.spec import Scenario
+
+
+def _convert(path: str, value: Any, hint: Any) -> Any:
+    origin = typing.get_origin(hint)
+    if dataclasses.is_dataclass(hint):
+        return from_dict(hint, value, path)
+    if origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if value is None:
+            return None
+        return _convert(path, value, args[0])
+    if origin is typing.Literal:
+        if value not in typing.get_args(hint):
+            raise SafeSwarmError(f"{path}: must be one of {list(typing.get_args(hint))} (got {value!r})")
+        return value
+    if origin is tuple:
+        args = typing.get_args(hint)
+        items = value if isinstance(value, (list, tuple)) else [value]
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(f"{path}[{i}]", v, args[0]) for i, v in enumerate(items))
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and len(args) == 2:
+            items = [value, value]  # a fixed value given for a range
+        if len(items) != len(args):
+            raise SafeSwarmError(f"{path}: expected {len(args)} values (got {value!r})")
+        return tuple(_convert(f"{path}[{i}]", v, a) for i, (v, a) in enumerate(zip(items, args)))
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise SafeSwarmError(f"{path}: expected a number (got {value!r})")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise SafeSwarmError(f"{path}: expected an integer (got {value!r})")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise SafeSwarmError(f"{path}: expected a string (got {value!r})")
+        return value
+    raise TypeError(f"unsupported field type {hint} at {path}")  # a bug in spec.py, not user input
+
+
+def from_dict(cls: type, data: Any, path: str = "scenario") -> Any:
+    """Build dataclass `cls` from `data`, naming the first unknown or mistyped field."""
+    if not isinstance(data, dict):
+        raise SafeSwarmError(f"{path}: expected a mapping of fields (got {type(data).__name__})")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for key in data:
+        if key not in names:
+            raise SafeSwarmError(f"{path}.{key}: unknown field; known: {', '.join(sorted(names))}")
+    kwargs = {k: _convert(f"{path}.{k}" if path != "scenario" else k, v, hints[k]) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def to_dict(obj: Any) -> dict:
+    """Plain, YAML/JSON-friendly form of a scenario (tuples as lists)."""
+
+    def plain(v: Any) -> Any:
+        if dataclasses.is_dataclass(v):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, tuple):
+            return [plain(x) for x in v]
+        return v
+
+    return plain(obj)
+
+
+def load_yaml(path: str | Path) -> Scenario:
+    path = Path(path)
+    if not path.is_file():
+        raise SafeSwarmError(f"scenario file {path}: not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise SafeSwarmError(f"scenario file {path}: malformed YAML{where}") from None
+    if data is None:
+        raise SafeSwarmError(f"scenario file {path}: empty")
+    if isinstance(data, dict) and "name" not in data:
+        data = {"name": path.stem, **data}
+    return from_dict(Scenario, data).validate()

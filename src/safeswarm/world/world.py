@@ -1,0 +1,298 @@
+"""The batched landing world: B worlds x N drones, pads, obstacles, pedestrians, contacts.
+
+Pure functions over a `WorldState` pytree; `World` only holds what is fixed for a run (the
+scenario, the crazyflow pipelines, the batch size). One `step` is one policy step: the drones'
+physics runs `scenario.substeps` times under the velocity command, then pads and pedestrians
+move and every contact is checked. Contacts are counted by kind and never resolved: a drone that
+touches anything other than its own pad's top, gently, is out of the episode where it stopped
+(it stays in the world as an obstacle). A drone that lands rests on its pad and rides along.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from jax import Array
+
+from safeswarm.scenario.spec import Scenario
+from safeswarm.world import geometry as geo
+from safeswarm.world.crowd import Crowd, crowd_step
+from safeswarm.world.drones import build_groups, physics_step, set_start, velocity_setpoint
+from safeswarm.world.layout import Layout, sample_layout
+from safeswarm.world.pads import pad_motion
+
+FLYING, LANDED, CRASHED = 0, 1, 2
+# Collision kinds, as bits of WorldState.events.
+DRONE, OBSTACLE, PEDESTRIAN, FLOOR, PAD, BOUNDS = 1, 2, 4, 8, 16, 32
+KINDS = {"drone_drone": DRONE, "drone_obstacle": OBSTACLE, "drone_pedestrian": PEDESTRIAN,
+         "drone_floor": FLOOR, "drone_pad": PAD, "out_of_bounds": BOUNDS}
+
+
+@struct.dataclass
+class WorldState:
+    sims: tuple  # crazyflow SimData, one per model group
+    refs: tuple  # reference positions per group, (B, n_g, 3)
+    step: Array  # (B,) policy steps since reset
+    layout: Layout  # (B, ...)
+    pad_pos: Array  # (B, N, 3) centre of each pad's top
+    pad_vel: Array  # (B, N, 3)
+    crowd: Crowd  # (B, P, ...)
+    status: Array  # (B, N) FLYING / LANDED / CRASHED
+    hold: Array  # (B, N, 3) where a crashed drone stopped; for a landed one, its offset on the pad
+    events: Array  # (B, N) collision-kind bits, accumulated over the episode
+    touchdown_step: Array  # (B, N) policy step of touchdown, -1 before
+    touchdown_error: Array  # (B, N) horizontal distance to the pad centre at touchdown (m)
+    min_separation: Array  # (B, N) smallest clearance to anything while flying (m)
+    queue: Array  # (B, L, N, 3) commands waiting out the action latency
+    key: Array  # (B,) PRNG keys
+
+
+@struct.dataclass
+class Geometry:
+    """What each drone can see of the solids around it, for observations, rewards and filters."""
+
+    obstacle_vec: Array  # (B, N, M, 3) closest point of each solid minus the drone position
+    obstacle_vel: Array  # (B, N, M, 3) velocity of that solid
+    obstacle_valid: Array  # (B, N, M) False for the drone's own pad
+    drone_vec: Array  # (B, N, N, 3) other drone minus this one
+    drone_vel: Array  # (B, N, N, 3) other drone's velocity minus this one's
+    drone_valid: Array  # (B, N, N) False on the diagonal
+
+
+class World:
+    def __init__(self, scenario: Scenario, n_worlds: int):
+        self.scenario = scenario
+        self.n_worlds = n_worlds
+        self.n = scenario.n_drones
+        models = [scenario.drones.model_of(i) for i in range(self.n)]
+        self.models = models
+        self.groups = build_groups(models, scenario.drones.dynamics, n_worlds, scenario.physics_hz)
+        order = np.concatenate([g.index for g in self.groups])
+        self._gather = np.argsort(order)  # concatenated-group order -> scenario order
+        self.half = np.asarray(scenario.arena.size, np.float32) / 2
+        sc = scenario
+        self.n_obstacles = sc.obstacles.cylinders + sc.obstacles.boxes + sc.pedestrians.count + self.n
+        own = np.zeros((self.n, self.n_obstacles), bool)
+        first_pad = sc.obstacles.cylinders + sc.obstacles.boxes + sc.pedestrians.count
+        own[np.arange(self.n), first_pad + np.arange(self.n)] = True
+        self._own_pad = own
+
+    # -- drone state in scenario order ------------------------------------------------------
+    def _join(self, parts: list[Array]) -> Array:
+        return jnp.concatenate(parts, axis=1)[:, self._gather]
+
+    def _split(self, x: Array) -> list[Array]:
+        return [x[:, g.index] for g in self.groups]
+
+    def drone_pos(self, s: WorldState) -> Array:
+        return self._join([d.states.pos for d in s.sims])
+
+    def drone_vel(self, s: WorldState) -> Array:
+        return self._join([d.states.vel for d in s.sims])
+
+    def drone_quat(self, s: WorldState) -> Array:
+        return self._join([d.states.quat for d in s.sims])
+
+    # -- reset -------------------------------------------------------------------------------
+    @partial(jax.jit, static_argnums=0)
+    def reset(self, key: Array) -> WorldState:
+        keys = jax.random.split(key, self.n_worlds)
+        return self._fresh(keys)
+
+    def _fresh(self, keys: Array) -> WorldState:
+        sc = self.scenario
+        layout_keys, run_keys = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
+        layout = jax.vmap(lambda k: sample_layout(k, sc))(layout_keys)
+        sims, refs = [], []
+        for g, start, scale in zip(self.groups, self._split(layout.start), self._split(layout.mass_scale[..., None])):
+            sims.append(set_start(g.default, start, scale[..., 0], g.ctrl_mass))
+            refs.append(start)
+        t = jnp.zeros((self.n_worlds, 1))
+        pad_pos, pad_vel = self._pads(layout, t)
+        crowd = Crowd(pos=layout.ped_pos, vel=jnp.zeros_like(layout.ped_pos), goal=layout.ped_goal,
+                      speed=layout.ped_speed, timer=jnp.zeros(layout.ped_speed.shape))
+        b, n = self.n_worlds, self.n
+        return WorldState(
+            sims=tuple(sims), refs=tuple(refs), step=jnp.zeros(b, jnp.int32), layout=layout,
+            pad_pos=pad_pos, pad_vel=pad_vel, crowd=crowd,
+            status=jnp.zeros((b, n), jnp.int32), hold=jnp.zeros((b, n, 3)),
+            events=jnp.zeros((b, n), jnp.int32), touchdown_step=jnp.full((b, n), -1, jnp.int32),
+            touchdown_error=jnp.full((b, n), jnp.nan), min_separation=jnp.full((b, n), jnp.inf),
+            queue=jnp.zeros((b, sc.sensing.action_latency, n, 3)), key=run_keys,
+        )
+
+    def reset_where(self, s: WorldState, done: Array) -> WorldState:
+        """Fresh episodes in the worlds flagged `done` (B,); the others continue untouched."""
+        fresh = self._fresh(jax.vmap(lambda k: jax.random.split(k)[0])(s.key))
+        keys = jax.vmap(lambda k: jax.random.split(k)[1])(s.key)
+        s = s.replace(key=keys)
+
+        def pick(new, old):
+            if not hasattr(new, "ndim") or new.ndim == 0 or new.shape[0] != self.n_worlds:
+                return old
+            if jax.dtypes.issubdtype(new.dtype, jax.dtypes.prng_key):
+                return old
+            return jnp.where(done.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+
+        return jax.tree.map(pick, fresh, s)
+
+    # -- pieces of a step --------------------------------------------------------------------
+    def _pads(self, layout: Layout, t: Array) -> tuple[Array, Array]:
+        xy, vxy = pad_motion(t, layout.pad_origin, layout.pad_kind, layout.pad_speed,
+                             layout.pad_amplitude, layout.pad_heading, layout.pad_phase)
+        top = jnp.full(xy.shape[:-1] + (1,), self.scenario.pads.height)
+        return jnp.concatenate([xy, top], -1), jnp.concatenate([vxy, jnp.zeros_like(top)], -1)
+
+    def _discs(self, layout: Layout, crowd: Crowd, pad_pos: Array, pad_vel: Array):
+        """All vertical cylinders: static cylinders, pedestrians, pads (centre, radius, top, vel)."""
+        sc = self.scenario
+        b = self.n_worlds
+        n_p = sc.pedestrians.count
+        centre = jnp.concatenate([layout.cyl[..., :2], crowd.pos, pad_pos[..., :2]], axis=1)
+        radius = jnp.concatenate([layout.cyl[..., 2], jnp.full((b, n_p), sc.pedestrians.radius),
+                                  jnp.full((b, self.n), sc.pads.radius)], axis=1)
+        top = jnp.concatenate([layout.cyl[..., 3], jnp.full((b, n_p), sc.pedestrians.height),
+                               jnp.full((b, self.n), sc.pads.height)], axis=1)
+        vel = jnp.concatenate([jnp.zeros_like(layout.cyl[..., :2]), crowd.vel, pad_vel[..., :2]], axis=1)
+        return centre, radius, top, vel
+
+    def geometry(self, s: WorldState) -> Geometry:
+        sc = self.scenario
+        pos, vel = self.drone_pos(s), self.drone_vel(s)
+        centre, radius, top, dvel = self._discs(s.layout, s.crowd, s.pad_pos, s.pad_vel)
+        p = pos[:, :, None, :]
+        q_disc = geo.closest_on_cylinder(p, centre[:, None], radius[:, None], top[:, None])
+        box = s.layout.box
+        q_box = geo.closest_on_box(p, box[:, None, :, :2], box[:, None, :, 2:4], box[:, None, :, 4])
+        nc = sc.obstacles.cylinders
+        # Order: cylinders, boxes, pedestrians, pads (matches `_own_pad`).
+        q = jnp.concatenate([q_disc[:, :, :nc], q_box, q_disc[:, :, nc:]], axis=2)
+        v2 = jnp.concatenate([dvel[:, :nc], jnp.zeros_like(box[..., :2]), dvel[:, nc:]], axis=1)
+        v3 = jnp.concatenate([v2, jnp.zeros_like(v2[..., :1])], -1)
+        m = self.n_obstacles
+        return Geometry(
+            obstacle_vec=q - p,
+            obstacle_vel=jnp.broadcast_to(v3[:, None], (self.n_worlds, self.n, m, 3)),
+            obstacle_valid=jnp.broadcast_to(~self._own_pad, (self.n_worlds, self.n, m)),
+            drone_vec=geo.pairwise(pos),
+            drone_vel=geo.pairwise(vel),
+            drone_valid=jnp.broadcast_to(~np.eye(self.n, dtype=bool), (self.n_worlds, self.n, self.n)),
+        )
+
+    def _move_drones(self, s: WorldState, cmd: Array) -> tuple[tuple, tuple]:
+        dt = 1.0 / self.scenario.physics_hz
+        cmds = self._split(cmd)
+
+        def substep(carry, _):
+            sims, refs = carry
+            new_sims, new_refs = [], []
+            for g, data, ref, v in zip(self.groups, sims, refs, cmds):
+                ref, setpoint = velocity_setpoint(data.states.pos, ref, v, dt)
+                new_sims.append(physics_step(g, data, setpoint))
+                new_refs.append(ref)
+            return (tuple(new_sims), tuple(new_refs)), None
+
+        (sims, refs), _ = jax.lax.scan(substep, (s.sims, s.refs), length=self.scenario.substeps)
+        return sims, refs
+
+    def _pin(self, sims: tuple, refs: tuple, frozen: Array, pos: Array, vel: Array) -> tuple[tuple, tuple]:
+        """Overwrite the physics state of landed and crashed drones (they no longer fly)."""
+        out_sims, out_refs = [], []
+        for data, ref, f, p, v in zip(sims, refs, self._split(frozen), self._split(pos), self._split(vel)):
+            st = data.states
+            f3 = f[..., None]
+            st = st.replace(
+                pos=jnp.where(f3, p, st.pos), vel=jnp.where(f3, v, st.vel),
+                quat=jnp.where(f[..., None], jnp.array([0.0, 0.0, 0.0, 1.0]), st.quat),
+                ang_vel=jnp.where(f3, 0.0, st.ang_vel),
+            )
+            out_sims.append(data.replace(states=st))
+            out_refs.append(jnp.where(f3, p, ref))
+        return tuple(out_sims), tuple(out_refs)
+
+    # -- step --------------------------------------------------------------------------------
+    @partial(jax.jit, static_argnums=0)
+    def step(self, s: WorldState, action: Array) -> tuple[WorldState, Geometry]:
+        sc = self.scenario
+        r, hd = sc.drones.radius, sc.drones.height / 2
+        cmd = jnp.clip(action, -sc.max_speed, sc.max_speed)
+        if sc.sensing.action_latency:
+            queue = jnp.concatenate([s.queue[:, 1:], cmd[:, None]], axis=1)
+            cmd, s = s.queue[:, 0], s.replace(queue=queue)
+        flying = s.status == FLYING
+        cmd = jnp.where(flying[..., None], cmd, 0.0)
+        sims, refs = self._move_drones(s, cmd)
+
+        t = ((s.step + 1) / sc.policy_hz)[:, None]
+        pad_pos, pad_vel = self._pads(s.layout, t)
+        keys = jax.vmap(lambda k: jax.random.split(k))(s.key)
+        disc_c, disc_r = s.layout.cyl[..., :2], s.layout.cyl[..., 2]
+        pad_r = jnp.full(pad_pos.shape[:2], sc.pads.radius)
+        crowd = jax.vmap(
+            lambda k, c, dc, dr, pc, pr, bx: crowd_step(
+                k, c, sc.pedestrians, sc.dt, jnp.asarray(self.half),
+                jnp.concatenate([dc, pc]), jnp.concatenate([dr, pr]), bx[:, :2], bx[:, 2:4])
+        )(keys[:, 1], s.crowd, disc_c, disc_r, pad_pos[..., :2], pad_r, s.layout.box)
+
+        pos = self._join([d.states.pos for d in sims])
+        vel = self._join([d.states.vel for d in sims])
+        # Contacts, for the drones that flew this step.
+        centre, radius, top, _ = self._discs(s.layout, crowd, pad_pos, pad_vel)
+        p = pos[:, :, None, :]
+        hit_disc = geo.drone_hits_cylinder(p, r, hd, centre[:, None], radius[:, None], top[:, None])
+        box = s.layout.box
+        hit_box = geo.drone_hits_box(p, r, hd, box[:, None, :, :2], box[:, None, :, 2:4], box[:, None, :, 4])
+        nc, n_p = sc.obstacles.cylinders, sc.pedestrians.count
+        hit_obstacle = jnp.any(hit_disc[..., :nc], -1) | jnp.any(hit_box, -1)
+        hit_ped = jnp.any(hit_disc[..., nc:nc + n_p], -1)
+        hit_pad = hit_disc[..., nc + n_p:]  # (B, N, N): drone i touches pad j
+        own = jnp.eye(self.n, dtype=bool)
+        hit_other_pad = jnp.any(hit_pad & ~own, -1)
+        hit_own_pad = jnp.any(hit_pad & own, -1)
+        sep = jnp.linalg.norm(geo.pairwise(pos), axis=-1) + jnp.where(own, jnp.inf, 0.0)
+        hit_drone = jnp.any(sep < 2 * r, -1)
+        hit_floor = pos[..., 2] - hd <= 0.0
+        out = jnp.any(jnp.abs(pos[..., :2]) > self.half, -1) | (pos[..., 2] > sc.arena.ceiling)
+
+        # Touch-down: bottom at the own pad's top, centre over the pad, gently.
+        own_pad = pad_pos
+        horizontal = jnp.linalg.norm(pos[..., :2] - own_pad[..., :2], axis=-1)
+        bottom = pos[..., 2] - hd
+        allowance = sc.max_speed * sc.dt + sc.landing.tolerance
+        rel_speed = jnp.linalg.norm(vel - pad_vel, axis=-1)
+        touching = hit_own_pad | ((horizontal < sc.pads.radius + r) & (bottom <= own_pad[..., 2] + sc.landing.tolerance))
+        gentle = (horizontal <= sc.pads.radius) & (bottom >= own_pad[..., 2] - allowance) & (rel_speed <= sc.landing.touchdown_speed)
+        lands = flying & touching & gentle
+        bits = (DRONE * hit_drone + OBSTACLE * hit_obstacle + PEDESTRIAN * hit_ped + FLOOR * hit_floor
+                + PAD * (hit_other_pad | (touching & ~gentle)) + BOUNDS * out)
+        bits = jnp.where(flying, bits, 0)
+        crashes = bits > 0
+        lands = lands & ~crashes
+        status = jnp.where(crashes, CRASHED, jnp.where(lands, LANDED, s.status))
+        events = s.events | bits
+
+        offset = jnp.concatenate([pos[..., :2] - own_pad[..., :2], jnp.zeros_like(pos[..., :1])], -1)
+        hold = jnp.where(crashes[..., None], pos, jnp.where(lands[..., None], offset, s.hold))
+        step = s.step + 1
+        touchdown_step = jnp.where(lands, step[:, None], s.touchdown_step)
+        touchdown_error = jnp.where(lands, horizontal, s.touchdown_error)
+
+        # Landed drones sit on their pad top and ride along; crashed ones stay where they stopped.
+        on_pad = own_pad + hold * jnp.array([1.0, 1.0, 0.0]) + jnp.array([0.0, 0.0, hd])
+        frozen_pos = jnp.where((status == LANDED)[..., None], on_pad, hold)
+        frozen_vel = jnp.where((status == LANDED)[..., None], pad_vel, 0.0)
+        frozen = status != FLYING
+        sims, refs = self._pin(sims, refs, frozen, frozen_pos, frozen_vel)
+
+        s = s.replace(sims=sims, refs=refs, step=step, pad_pos=pad_pos, pad_vel=pad_vel, crowd=crowd,
+                      status=status, hold=hold, events=events, touchdown_step=touchdown_step,
+                      touchdown_error=touchdown_error, key=keys[:, 0])
+        g = self.geometry(s)
+        clearance = jnp.min(jnp.where(g.obstacle_valid, jnp.linalg.norm(g.obstacle_vec, axis=-1), jnp.inf), -1) - r
+        clearance = jnp.minimum(clearance, jnp.min(sep, -1) - 2 * r)
+        min_sep = jnp.where(flying, jnp.minimum(s.min_separation, clearance), s.min_separation)
+        return s.replace(min_separation=min_sep), g
