@@ -25,7 +25,7 @@ from jax import Array
 
 from safeswarm.runtime import cache_dir
 
-LEASH = 0.2  # m: largest gap between the reference position and the drone
+LEASH = 0.05  # m: largest gap between the reference position and the drone
 
 
 @contextlib.contextmanager

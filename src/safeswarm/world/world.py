@@ -100,7 +100,11 @@ class World:
     # -- reset -------------------------------------------------------------------------------
     @partial(jax.jit, static_argnums=0)
     def reset(self, key: Array) -> WorldState:
-        keys = jax.random.split(key, self.n_worlds)
+        return self._fresh(jax.random.split(key, self.n_worlds))
+
+    @partial(jax.jit, static_argnums=0)
+    def reset_from(self, keys: Array) -> WorldState:
+        """One key per world: episode i depends only on keys[i], not on the batch it is in."""
         return self._fresh(keys)
 
     def _fresh(self, keys: Array) -> WorldState:

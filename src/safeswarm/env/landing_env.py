@@ -1,0 +1,115 @@
+"""LandingEnv: the multi-agent landing task over a batch of worlds, pure JAX, auto-resetting.
+
+`step` returns, per world and drone, the local observation, the paper's reward and an `active`
+flag (the drone was still flying before this step: learners mask the others out); per world, the
+global state for a centralised critic, `terminated` (every drone landed or crashed) and
+`truncated` (time limit). With auto-reset the returned observation already belongs to the next
+episode, and `info.final` holds the finished episodes' metrics.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax import Array
+
+from safeswarm.env.metrics import EpisodeMetrics, episode_metrics
+from safeswarm.env.observation import ObsLayout, global_state, local_observation
+from safeswarm.env.reward import RewardTerms, reward_terms
+from safeswarm.scenario.spec import Scenario
+from safeswarm.world.world import CRASHED, FLYING, LANDED, Geometry, World, WorldState
+
+
+@struct.dataclass
+class Observation:
+    local: Array  # (B, N, obs_size)
+    state: Array  # (B, G) global state
+    active: Array  # (B, N) drone still flying
+
+
+@struct.dataclass
+class StepInfo:
+    terms: RewardTerms  # (B, N) each reward term
+    terminated: Array  # (B,)
+    truncated: Array  # (B,)
+    final: EpisodeMetrics  # metrics of the episode that ended in each world (valid where done)
+
+
+class LandingEnv:
+    def __init__(self, scenario: Scenario, n_worlds: int):
+        self.scenario = scenario
+        self.n_worlds = n_worlds
+        self.n_agents = scenario.n_drones
+        self.world = World(scenario, n_worlds)
+        self.layout = ObsLayout(scenario.sensing.k_obstacles, scenario.sensing.k_drones)
+        self.obs_size = self.layout.size
+        sc = scenario
+        self.state_size = (15 * sc.n_drones + 4 * sc.obstacles.cylinders + 5 * sc.obstacles.boxes
+                           + 4 * sc.pedestrians.count)
+
+    def _target(self, s: WorldState) -> Array:
+        return s.pad_pos + jnp.array([0.0, 0.0, self.scenario.drones.height / 2])
+
+    def observe(self, s: WorldState, g: Geometry, active: Array) -> Observation:
+        w = self.world
+        pos, vel = w.drone_pos(s), w.drone_vel(s)
+        local = local_observation(self.layout, pos, vel, w.drone_quat(s), self._target(s), s.pad_vel, g)
+        noise = self.scenario.sensing.observation_noise
+        if noise > 0:
+            # A stream of its own per world, so noise never correlates with the world's dynamics.
+            draw = jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, 1), local.shape[1:]))
+            local = local + noise * draw(s.key)
+        state = global_state(pos, vel, s.pad_pos, s.pad_vel, s.status, s.layout.cyl, s.layout.box,
+                             s.crowd.pos, s.crowd.vel)
+        return Observation(local=local, state=state, active=active)
+
+    @partial(jax.jit, static_argnums=0)
+    def reset(self, key: Array) -> tuple[WorldState, Observation]:
+        s = self.world.reset(key)
+        return s, self.observe(s, self.world.geometry(s), s.status == FLYING)
+
+    @partial(jax.jit, static_argnums=0)
+    def reset_from(self, keys: Array) -> tuple[WorldState, Observation]:
+        s = self.world.reset_from(keys)
+        return s, self.observe(s, self.world.geometry(s), s.status == FLYING)
+
+    def _step(self, s: WorldState, action: Array):
+        sc = self.scenario
+        flying_before = s.status == FLYING
+        s, g = self.world.step(s, action)
+        pos, vel = self.world.drone_pos(s), self.world.drone_vel(s)
+        target = self._target(s)
+        below = (pos[..., 2] < target[..., 2]) & (s.status == FLYING)
+        terms = reward_terms(sc.reward, pos - target, vel, g.obstacle_vec, g.obstacle_valid, below,
+                             flying_before & (s.status == CRASHED), flying_before & (s.status == LANDED),
+                             flying_before)
+        terminated = jnp.all(s.status != FLYING, axis=-1)
+        truncated = (s.step >= sc.max_steps) & ~terminated
+        return s, g, terms, terminated, truncated
+
+    @partial(jax.jit, static_argnums=0)
+    def step(self, s: WorldState, action: Array) -> tuple[WorldState, Observation, Array, Array, StepInfo]:
+        """One policy step with auto-reset; returns (state, obs, reward, done, info)."""
+        s, g, terms, terminated, truncated = self._step(s, action)
+        done = terminated | truncated
+        final = episode_metrics(s, self.scenario.policy_hz, self.scenario.pads.radius)
+        active = s.status == FLYING
+        s_next = self.world.reset_where(s, done)
+        g = jax.tree.map(lambda new, old: jnp.where(done.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
+                         self.world.geometry(s_next), g)
+        active = jnp.where(done[:, None], s_next.status == FLYING, active)
+        obs = self.observe(s_next, g, active)
+        info = StepInfo(terms=terms, terminated=terminated, truncated=truncated, final=final)
+        return s_next, obs, terms.total(), done, info
+
+    @partial(jax.jit, static_argnums=0)
+    def step_once(self, s: WorldState, action: Array) -> tuple[WorldState, Observation, Array, Array, StepInfo]:
+        """One policy step without reset: a finished world stays as it ended (for evaluation)."""
+        s, g, terms, terminated, truncated = self._step(s, action)
+        final = episode_metrics(s, self.scenario.policy_hz, self.scenario.pads.radius)
+        obs = self.observe(s, g, s.status == FLYING)
+        info = StepInfo(terms=terms, terminated=terminated, truncated=truncated, final=final)
+        return s, obs, terms.total(), terminated | truncated, info

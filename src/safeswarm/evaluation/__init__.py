@@ -1,0 +1,1 @@
+"""Evaluation: whole episodes of any policy, metrics with confidence intervals."""

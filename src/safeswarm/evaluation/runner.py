@@ -1,0 +1,55 @@
+"""Run whole episodes of a policy in the batched environment and collect their metrics."""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from safeswarm.env.landing_env import LandingEnv
+from safeswarm.env.metrics import EpisodeMetrics, episode_metrics
+from safeswarm.policies import Policy
+
+EVAL_STREAM = 0x5AFE  # folded into the seed so evaluation never reuses a training episode
+
+
+def episode_keys(seed: int, start: int, count: int) -> jax.Array:
+    base = jax.random.fold_in(jax.random.key(seed), EVAL_STREAM)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(start, start + count))
+
+
+@partial(jax.jit, static_argnums=(0, 1))
+def _run_batch(env: LandingEnv, policy: Policy, keys: jax.Array) -> EpisodeMetrics:
+    s, obs = env.reset_from(keys)
+    act_key = jax.random.fold_in(keys[0], 1)
+
+    def cond(carry):
+        s, _, done, t, _ = carry
+        return (t < env.scenario.max_steps) & ~jnp.all(done)
+
+    def body(carry):
+        s, obs, done, t, _ = carry
+        action = policy(jax.random.fold_in(act_key, t), obs.local)
+        s, obs, _, step_done, info = env.step_once(s, action)
+        return s, obs, done | step_done, t + 1, info.final
+
+    first = episode_metrics(s, env.scenario.policy_hz, env.scenario.pads.radius)
+    carry = (s, obs, jnp.zeros(env.n_worlds, bool), jnp.array(0), first)
+    return jax.lax.while_loop(cond, body, carry)[4]
+
+
+def run_episodes(env: LandingEnv, policy: Policy, episodes: int, seed: int,
+                 progress: bool = True) -> dict[str, np.ndarray]:
+    """Metrics of `episodes` episodes as numpy arrays with a leading episode axis."""
+    chunks = []
+    with tqdm(total=episodes, unit="ep", disable=not progress, desc="episodes", leave=False) as bar:
+        for start in range(0, episodes, env.n_worlds):
+            keys = episode_keys(seed, start, env.n_worlds)
+            m = jax.device_get(_run_batch(env, policy, keys))
+            take = min(env.n_worlds, episodes - start)
+            chunks.append(jax.tree.map(lambda x: np.asarray(x)[:take], m))
+            bar.update(take)
+    return {f: np.concatenate([getattr(c, f) for c in chunks]) for f in EpisodeMetrics.__dataclass_fields__}

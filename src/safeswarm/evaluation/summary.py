@@ -1,0 +1,65 @@
+"""From per-episode metrics to the evaluation JSON and the terminal table."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from safeswarm.evaluation.stats import bootstrap_mean, wilson
+from safeswarm.world.world import KINDS
+
+
+def summarize(m: dict[str, np.ndarray], seed: int = 0) -> dict:
+    episodes = int(m["success"].shape[0])
+    ep_success = m["success"].all(axis=1)
+    drone_success = m["success"]
+    collided = m["collisions"].any(axis=(1, 2))
+    err = m["error"][drone_success] * 100.0
+    time = m["time"][drone_success]
+    k_ep = int(ep_success.sum())
+    k_dr, n_dr = int(drone_success.sum()), int(drone_success.size)
+    sep = m["min_separation"][np.isfinite(m["min_separation"])]
+    return {
+        "episodes": episodes,
+        "drones_per_episode": int(m["success"].shape[1]),
+        "success_rate": k_ep / episodes,
+        "success_ci95": list(wilson(k_ep, episodes)),
+        "drone_success_rate": k_dr / n_dr,
+        "drone_success_ci95": list(wilson(k_dr, n_dr)),
+        "landed_rate": float(m["landed"].mean()),
+        "precision_cm": float(err.mean()) if err.size else None,
+        "precision_ci95": list(bootstrap_mean(err, seed)) if err.size else None,
+        "time_s": float(time.mean()) if time.size else None,
+        "time_ci95": list(bootstrap_mean(time, seed)) if time.size else None,
+        "collision_rate": float(collided.mean()),
+        "collision_ci95": list(wilson(int(collided.sum()), episodes)),
+        "collisions": {kind: int(m["collisions"][..., j].sum()) for j, kind in enumerate(KINDS)},
+        "timeouts": int((~m["landed"] & ~m["collisions"].any(axis=2)).sum()),
+        "min_separation_m": float(sep.min()) if sep.size else None,
+        "mean_min_separation_m": float(sep.mean()) if sep.size else None,
+        "layout_failures": int((~m["layout_ok"]).sum()),
+    }
+
+
+def _fmt(value, scale: float = 1.0, digits: int = 1) -> str:
+    return "-" if value is None else f"{value * scale:.{digits}f}"
+
+
+def format_table(s: dict) -> str:
+    lo, hi = s["success_ci95"]
+    dlo, dhi = s["drone_success_ci95"]
+    clo, chi = s["collision_ci95"]
+    rows = [
+        ("episodes", f"{s['episodes']} x {s['drones_per_episode']} drones"),
+        ("episode success", f"{s['success_rate'] * 100:.1f} %  [{lo * 100:.1f}, {hi * 100:.1f}]"),
+        ("drone success", f"{s['drone_success_rate'] * 100:.1f} %  [{dlo * 100:.1f}, {dhi * 100:.1f}]"),
+        ("precision", f"{_fmt(s['precision_cm'], 1, 2)} cm" + (
+            f"  [{s['precision_ci95'][0]:.2f}, {s['precision_ci95'][1]:.2f}]" if s["precision_ci95"] else "")),
+        ("landing time", f"{_fmt(s['time_s'], 1, 2)} s" + (
+            f"  [{s['time_ci95'][0]:.2f}, {s['time_ci95'][1]:.2f}]" if s["time_ci95"] else "")),
+        ("collision rate", f"{s['collision_rate'] * 100:.1f} %  [{clo * 100:.1f}, {chi * 100:.1f}]"),
+        ("collisions", ", ".join(f"{k} {v}" for k, v in s["collisions"].items())),
+        ("timeouts (drones)", str(s["timeouts"])),
+        ("min separation", f"{_fmt(s['min_separation_m'], 100, 1)} cm"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
