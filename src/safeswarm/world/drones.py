@@ -5,7 +5,9 @@ into groups of one model each, every group a crazyflow pipeline of its own; the 
 groups back into scenario order, so drone i is always the scenario's drone i.
 
 A world-frame velocity command is tracked the way a Crazyflie's high-level setpoint would be:
-the full-state setpoint carries the commanded velocity as feed-forward and a reference position
+the full-state setpoint carries a reference velocity that slews toward the command at a bounded
+acceleration (crazyflow's Mellinger controller has no tilt limit; an unslewed step in the
+command saturates the motors and can flip a first-principles drone), and a reference position
 that integrates it, kept on a short leash so that a blocked drone does not wind up.
 """
 
@@ -26,6 +28,7 @@ from jax import Array
 from safeswarm.runtime import cache_dir
 
 LEASH = 0.05  # m: largest gap between the reference position and the drone
+MAX_ACCEL = 3.0  # m/s^2: slew limit of the reference velocity (about 17 degrees of tilt)
 
 
 @contextlib.contextmanager
@@ -81,12 +84,16 @@ def set_start(data, pos: Array, mass_scale: Array, ctrl_mass: float):
 
 
 def velocity_setpoint(pos: Array, ref: Array, vel_cmd: Array, dt: float) -> tuple[Array, Array]:
-    """Advance the reference position by the command and build the 16-element state setpoint."""
-    ref = ref + vel_cmd * dt
-    ref = pos + jnp.clip(ref - pos, -LEASH, LEASH)
+    """Advance the reference (..., 6: position, velocity) toward the command; build the
+    16-element state setpoint with the slewing velocity and its acceleration as feed-forward."""
+    step = jnp.clip(vel_cmd - ref[..., 3:], -MAX_ACCEL * dt, MAX_ACCEL * dt)
+    vel = ref[..., 3:] + step
+    ref_pos = ref[..., :3] + vel * dt
+    ref_pos = pos + jnp.clip(ref_pos - pos, -LEASH, LEASH)
     cmd = jnp.zeros(pos.shape[:-1] + (16,), pos.dtype)
-    cmd = cmd.at[..., 0:3].set(ref).at[..., 3:6].set(vel_cmd).at[..., 12].set(1.0)
-    return ref, cmd
+    cmd = cmd.at[..., 0:3].set(ref_pos).at[..., 3:6].set(vel)
+    cmd = cmd.at[..., 12].set(1.0)
+    return jnp.concatenate([ref_pos, vel], -1), cmd
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,7 @@ KINDS = {"drone_drone": DRONE, "drone_obstacle": OBSTACLE, "drone_pedestrian": P
 @struct.dataclass
 class WorldState:
     sims: tuple  # crazyflow SimData, one per model group
-    refs: tuple  # reference positions per group, (B, n_g, 3)
+    refs: tuple  # reference position and velocity per group, (B, n_g, 6)
     step: Array  # (B,) policy steps since reset
     layout: Layout  # (B, ...)
     pad_pos: Array  # (B, N, 3) centre of each pad's top
@@ -49,6 +49,8 @@ class WorldState:
     min_separation: Array  # (B, N) smallest clearance to anything while flying (m)
     queue: Array  # (B, L, N, 3) commands waiting out the action latency
     key: Array  # (B,) PRNG keys
+    next_layout: Layout  # (B, ...) the layout each world's next episode will use
+    tick: Array  # () steps since the first reset; picks the slice of next_layout to renew
 
 
 @struct.dataclass
@@ -61,6 +63,12 @@ class Geometry:
     drone_vec: Array  # (B, N, N, 3) other drone minus this one
     drone_vel: Array  # (B, N, N, 3) other drone's velocity minus this one's
     drone_valid: Array  # (B, N, N) False on the diagonal
+
+
+def _strong(x):
+    if not hasattr(x, "dtype") or jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+        return x
+    return jax.lax.convert_element_type(x, x.dtype) if getattr(x, "weak_type", False) else x
 
 
 class World:
@@ -80,6 +88,8 @@ class World:
         first_pad = sc.obstacles.cylinders + sc.obstacles.boxes + sc.pedestrians.count
         own[np.arange(self.n), first_pad + np.arange(self.n)] = True
         self._own_pad = own
+        chunk = max(1, n_worlds // 16)
+        self._chunk = chunk if n_worlds % chunk == 0 else n_worlds
 
     # -- drone state in scenario order ------------------------------------------------------
     def _join(self, parts: list[Array]) -> Array:
@@ -108,32 +118,46 @@ class World:
         return self._fresh(keys)
 
     def _fresh(self, keys: Array) -> WorldState:
+        split = jax.vmap(lambda k: tuple(jax.random.split(k, 3)))(keys)
+        layout = self._sample(split[0])
+        return self._build(layout, self._sample(split[1]), split[2], jnp.zeros((), jnp.int32))
+
+    def _sample(self, keys: Array) -> Layout:
+        return jax.vmap(lambda k: sample_layout(k, self.scenario))(keys)
+
+    def _build(self, layout: Layout, next_layout: Layout, run_keys: Array, tick: Array) -> WorldState:
         sc = self.scenario
-        layout_keys, run_keys = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
-        layout = jax.vmap(lambda k: sample_layout(k, sc))(layout_keys)
         sims, refs = [], []
         for g, start, scale in zip(self.groups, self._split(layout.start), self._split(layout.mass_scale[..., None])):
             sims.append(set_start(g.default, start, scale[..., 0], g.ctrl_mass))
-            refs.append(start)
+            refs.append(jnp.concatenate([start, jnp.zeros_like(start)], -1))
         t = jnp.zeros((self.n_worlds, 1))
         pad_pos, pad_vel = self._pads(layout, t)
         crowd = Crowd(pos=layout.ped_pos, vel=jnp.zeros_like(layout.ped_pos), goal=layout.ped_goal,
                       speed=layout.ped_speed, timer=jnp.zeros(layout.ped_speed.shape))
         b, n = self.n_worlds, self.n
-        return WorldState(
+        state = WorldState(
             sims=tuple(sims), refs=tuple(refs), step=jnp.zeros(b, jnp.int32), layout=layout,
             pad_pos=pad_pos, pad_vel=pad_vel, crowd=crowd,
             status=jnp.zeros((b, n), jnp.int32), hold=jnp.zeros((b, n, 3)),
             events=jnp.zeros((b, n), jnp.int32), touchdown_step=jnp.full((b, n), -1, jnp.int32),
             touchdown_error=jnp.full((b, n), jnp.nan), min_separation=jnp.full((b, n), jnp.inf),
             queue=jnp.zeros((b, sc.sensing.action_latency, n, 3)), key=run_keys,
+            next_layout=next_layout, tick=tick,
         )
+        # Strong dtypes everywhere: a weakly typed leaf would make `step` compile twice.
+        return jax.tree.map(_strong, state)
 
     def reset_where(self, s: WorldState, done: Array) -> WorldState:
-        """Fresh episodes in the worlds flagged `done` (B,); the others continue untouched."""
-        fresh = self._fresh(jax.vmap(lambda k: jax.random.split(k)[0])(s.key))
-        keys = jax.vmap(lambda k: jax.random.split(k)[1])(s.key)
-        s = s.replace(key=keys)
+        """Fresh episodes in the worlds flagged `done` (B,); the others continue untouched.
+
+        A new episode takes the layout sampled for it in advance. Sampling layouts costs about
+        as much as a step, so each step renews only one slice (1/16) of the advance layouts:
+        a world that ends two episodes within 16 steps reuses a layout, nothing else changes.
+        """
+        split = jax.vmap(lambda k: tuple(jax.random.split(k, 3)))(s.key)
+        fresh = self._build(s.next_layout, s.next_layout, split[1], s.tick)
+        s = s.replace(key=split[0])
 
         def pick(new, old):
             if not hasattr(new, "ndim") or new.ndim == 0 or new.shape[0] != self.n_worlds:
@@ -142,7 +166,14 @@ class World:
                 return old
             return jnp.where(done.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
 
-        return jax.tree.map(pick, fresh, s)
+        s = jax.tree.map(pick, fresh, s)
+        chunk = self._chunk
+        begin = (s.tick % (self.n_worlds // chunk)) * chunk
+        keys = jax.lax.dynamic_slice_in_dim(split[2], begin, chunk)
+        renewed = self._sample(keys)
+        next_layout = jax.tree.map(lambda old, new: jax.lax.dynamic_update_slice_in_dim(old, new, begin, 0),
+                                   s.next_layout, renewed)
+        return s.replace(next_layout=next_layout, tick=s.tick + 1)
 
     # -- pieces of a step --------------------------------------------------------------------
     def _pads(self, layout: Layout, t: Array) -> tuple[Array, Array]:
@@ -215,7 +246,7 @@ class World:
                 ang_vel=jnp.where(f3, 0.0, st.ang_vel),
             )
             out_sims.append(data.replace(states=st))
-            out_refs.append(jnp.where(f3, p, ref))
+            out_refs.append(jnp.where(f3, jnp.concatenate([p, v], -1), ref))
         return tuple(out_sims), tuple(out_refs)
 
     # -- step --------------------------------------------------------------------------------

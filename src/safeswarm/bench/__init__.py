@@ -1,0 +1,1 @@
+"""Benchmarks, run by `safeswarm bench`; every figure is measured beside its baseline."""

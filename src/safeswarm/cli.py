@@ -1,0 +1,175 @@
+"""The `safeswarm` command."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from safeswarm.errors import SafeSwarmError
+
+
+def _write_json(path: str, data: dict) -> None:
+    """Atomically: a crash never leaves half a file where a result should be."""
+    target = Path(path)
+    if target.parent and not target.parent.exists():
+        raise SafeSwarmError(f"--json {path}: folder {target.parent} does not exist")
+    tmp = target.with_name(target.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
+    os.replace(tmp, target)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.evaluation.runner import run_episodes
+    from safeswarm.evaluation.summary import format_table, summarize
+    from safeswarm.policies import resolve
+    from safeswarm.scenario import load, to_dict
+    from safeswarm.world.layout import check_feasible
+
+    sc = load(args.scenario)
+    check_feasible(sc)
+    env = LandingEnv(sc, min(args.batch, args.episodes))
+    policy = resolve(args.policy, env)
+    metrics = run_episodes(env, policy, args.episodes, args.seed, progress=not args.quiet)
+    summary = summarize(metrics, args.seed)
+    print(f"policy {args.policy} on scenario {sc.name} (backend {args.backend}, seed {args.seed})")
+    print(format_table(summary))
+    if args.json:
+        import crazyflow
+        import jax
+
+        from safeswarm import __version__
+
+        result = {**summary, "scenario": sc.name, "scenario_spec": to_dict(sc), "policy": args.policy,
+                  "backend": args.backend, "seed": args.seed,
+                  "versions": {"safeswarm": __version__, "crazyflow": crazyflow.__version__, "jax": jax.__version__}}
+        _write_json(args.json, _finite(result))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _finite(x):
+    """JSON has no NaN or infinity: write them as null."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite(v) for v in x]
+    if isinstance(x, float) and not (x == x and abs(x) != float("inf")):
+        return None
+    return x
+
+
+def cmd_bench_env(args: argparse.Namespace) -> int:
+    from safeswarm.bench.env_bench import bench_env
+    from safeswarm.scenario import load
+
+    sc = load(args.scenario)
+    rows = []
+    print(f"scenario {sc.name}: {sc.policy_hz} Hz policy, {sc.physics_hz} Hz physics, "
+          f"{sc.drones.dynamics} dynamics; drone control-steps per second")
+    print(f"{'worlds':>7} {'drones':>6} {'environment':>12} {'crazyflow':>12} {'ratio':>6}")
+    for n in args.drones:
+        for b in args.worlds:
+            r = bench_env(sc, b, n, args.seconds)
+            rows.append(r)
+            print(f"{b:>7} {n:>6} {r['env_steps_per_s']:>12,.0f} {r['crazyflow_steps_per_s']:>12,.0f} {r['ratio']:>6.2f}",
+                  flush=True)
+    if args.json:
+        _write_json(args.json, {"scenario": sc.name, "rows": rows})
+    return 0
+
+
+def cmd_scenario(args: argparse.Namespace) -> int:
+    import yaml
+
+    from safeswarm.scenario import BUILTINS, load, to_dict
+    from safeswarm.world.layout import check_feasible
+
+    if args.action == "list":
+        for name in BUILTINS:
+            sc = load(name)
+            print(f"{name:8} {sc.n_drones} drones, {sc.obstacles.count} obstacles, "
+                  f"{sc.pedestrians.count} pedestrians, pads {'/'.join(sc.pads.motion)}, "
+                  f"{sc.arena.size[0]:g}x{sc.arena.size[1]:g} m")
+        return 0
+    if not args.scenario:
+        raise SafeSwarmError(f"scenario {args.action}: name a scenario or YAML file")
+    sc = load(args.scenario)
+    if args.action == "check":
+        rate = check_feasible(sc)
+        print(f"{sc.name}: valid; {rate:.0%} of sampled layouts place everything")
+    else:
+        print(yaml.safe_dump(to_dict(sc), sort_keys=False), end="")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="safeswarm",
+        description="Safe decentralised landing of Crazyflie swarms among crowds (SafeSwarm).")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    ev = sub.add_parser("eval", help="evaluate a policy over many episodes",
+                        description="Run N episodes of a policy and print success, precision, "
+                                    "time and collisions with 95 %% intervals.")
+    ev.add_argument("--policy", default="apf", help="apf | random | hover (default: apf)")
+    ev.add_argument("--scenario", default="static", help="built-in name or YAML file (default: static)")
+    ev.add_argument("--episodes", type=_positive_int, default=1000, help="episodes (default: 1000)")
+    ev.add_argument("--seed", type=int, default=0, help="evaluation seed (default: 0)")
+    ev.add_argument("--batch", type=_positive_int, default=1000, help="episodes run at once (default: 1000)")
+    ev.add_argument("--backend", choices=["jax"], default="jax", help="simulator (default: jax)")
+    ev.add_argument("--json", help="also write the results to this JSON file")
+    ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    ev.set_defaults(func=cmd_eval)
+
+    bench = sub.add_parser("bench", help="benchmarks", description="Throughput benchmarks.")
+    bsub = bench.add_subparsers(dest="bench", required=True)
+    be = bsub.add_parser("env", help="environment vs raw crazyflow throughput",
+                         description="Drone control-steps per second of the full environment beside "
+                                     "crazyflow alone, same drones, same rates, same run.")
+    be.add_argument("--scenario", default="static", help="built-in name or YAML file (default: static)")
+    be.add_argument("--worlds", type=_positive_int, nargs="+", default=[1, 256, 1024, 4096])
+    be.add_argument("--drones", type=_positive_int, nargs="+", default=[4, 16])
+    be.add_argument("--seconds", type=float, default=3.0, help="timing window per measurement")
+    be.add_argument("--json", help="also write the figures to this JSON file")
+    be.set_defaults(func=cmd_bench_env)
+
+    scn = sub.add_parser("scenario", help="list, show or check scenarios",
+                         description="list: the built-ins; show: the resolved fields as YAML; "
+                                     "check: validate and test random placement.")
+    scn.add_argument("action", choices=["list", "show", "check"])
+    scn.add_argument("scenario", nargs="?", help="built-in name or YAML file")
+    scn.set_defaults(func=cmd_scenario)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from safeswarm.runtime import configure_jax
+
+    configure_jax()
+    try:
+        return args.func(args)
+    except SafeSwarmError as err:
+        print(f"safeswarm: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("safeswarm: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
