@@ -205,9 +205,11 @@ class Pedestrians:
     relaxation_time: float = 1.0
     """Social force: time to reach the preferred velocity (CrowdNav: 1 s)."""
     repulsion_strength: float = 2.0
-    """Social force A (m/s^2) (CrowdNav: 2)."""
-    repulsion_range: float = 1.0
-    """Social force B (m) (CrowdNav: 1)."""
+    """Social force A (m/s^2): push at contact, A * exp(-gap / B)."""
+    repulsion_range: float = 0.3
+    """Social force B (m). Longer ranges jam a dense crowd in a small arena: with CrowdNav's
+    A = 2, B = 1 the 12 pedestrians of `crowd` mostly stand still, pushed apart by each other,
+    the walls and the pads."""
     goal_tolerance: float = 0.3
     goal_timeout: float = 15.0
     """A pedestrian picks a new goal when it reaches its goal or after this many seconds."""

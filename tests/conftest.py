@@ -1,0 +1,3 @@
+from safeswarm.runtime import configure_jax
+
+configure_jax()

@@ -1,0 +1,105 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from pettingzoo.test import parallel_api_test
+
+from safeswarm.env import LandingEnv
+from safeswarm.env.pettingzoo_env import SafeSwarmParallelEnv
+from safeswarm.env.reward import reward_terms
+from safeswarm.evaluation.runner import run_episodes
+from safeswarm.evaluation.stats import wilson
+from safeswarm.evaluation.summary import summarize
+from safeswarm.policies import resolve
+from safeswarm.scenario import load
+from safeswarm.scenario.spec import Reward
+
+
+def test_each_reward_term_equals_a_hand_computation():
+    spec = Reward(lam=0.3, eps=0.1, collision_penalty=-7.0, edge_penalty=-0.2, gamma=-0.05, landing_bonus=4.0)
+    rel_pad = jnp.array([[[1.0, 2.0, -0.5], [0.0, 0.0, 0.1]]])
+    vel = jnp.array([[[0.3, 0.0, -0.4], [0.0, 0.1, 0.0]]])
+    obstacles = jnp.array([[[[0.5, 0.0, 0.0], [0.0, 2.0, 0.0]], [[1.0, 1.0, 0.0], [0.1, 0.0, 0.0]]]])
+    valid = jnp.array([[[True, True], [True, False]]])
+    t = reward_terms(spec, rel_pad, vel, obstacles, valid, below=jnp.array([[True, False]]),
+                     crashed_now=jnp.array([[False, True]]), landed_now=jnp.array([[True, False]]),
+                     flying_before=jnp.array([[True, True]]))
+    d2 = np.array([1 + 4 + 0.25, 0.01])
+    np.testing.assert_allclose(t.encourage[0], 0.3 / (d2 + 0.1), rtol=1e-6)
+    alpha = np.array([1 / (0.25 + 0.1), 1 / (2 + 0.1)])  # nearest valid solid; the masked one is ignored
+    v2 = np.array([0.09 + 0.16, 0.01])
+    np.testing.assert_allclose(t.velocity[0], -0.05 * v2 * (alpha + 1 / (d2 + 0.1)), rtol=1e-6)
+    np.testing.assert_allclose(t.edge[0], [-0.2, 0.0])
+    np.testing.assert_allclose(t.penalty[0], [0.0, -7.0])
+    np.testing.assert_allclose(t.landing[0], [4.0, 0.0])
+    np.testing.assert_allclose(t.total()[0], t.encourage[0] + t.velocity[0] + t.edge[0] + t.penalty[0] + t.landing[0])
+    done = reward_terms(spec, rel_pad, vel, obstacles, valid, jnp.array([[True, True]]), jnp.array([[True, True]]),
+                        jnp.array([[True, True]]), flying_before=jnp.array([[False, False]]))
+    assert float(jnp.abs(done.total()).max()) == 0.0  # finished drones earn nothing
+
+
+def test_observation_and_state_shapes_and_auto_reset():
+    sc = load("static")
+    env = LandingEnv(sc, 3)
+    s, obs = env.reset(jax.random.key(0))
+    assert obs.local.shape == (3, 4, env.obs_size) and obs.state.shape == (3, env.state_size)
+    assert bool(obs.active.all())
+    np.testing.assert_allclose(obs.local[..., 6:9], s.pad_pos + jnp.array([0, 0, sc.drones.height / 2])
+                               - env.world.drone_pos(s), atol=1e-6)
+    # Crash every drone into the floor: each episode ends, and its next observation is a new one.
+    ended = np.zeros(3, bool)
+    for _ in range(200):
+        s, obs, reward, done, info = env.step(s, jnp.tile(jnp.array([0.0, 0.0, -1.0]), (3, 4, 1)))
+        d = np.asarray(done)
+        if d.any():
+            assert np.all(np.asarray(info.terminated)[d])
+            assert not np.asarray(info.final.success)[d].any()
+            assert np.asarray(info.final.collisions)[d][..., 3].all()  # drone_floor, every drone
+            assert np.all(np.asarray(s.step)[d] == 0) and np.asarray(obs.active)[d].all()
+            r = np.asarray(reward)[d]  # the step's crashers pay the penalty, earlier crashers nothing
+            assert np.all((r <= sc.reward.collision_penalty + 1.0) | (r == 0.0)) and (r < 0).any()
+        ended |= d
+        if ended.all():
+            break
+    assert ended.all()
+
+
+def test_pettingzoo_api():
+    parallel_api_test(SafeSwarmParallelEnv(load("static")), num_cycles=60)
+
+
+def test_apf_lands_most_drones_in_static():
+    env = LandingEnv(load("static"), 64)
+    m = run_episodes(env, resolve("apf", env), 64, seed=3, progress=False)
+    s = summarize(m)
+    assert s["drone_success_rate"] >= 0.7, s
+    assert s["precision_cm"] < 3.0
+
+
+def test_random_policy_fails_where_apf_succeeds():
+    env = LandingEnv(load("single"), 32)
+    apf = summarize(run_episodes(env, resolve("apf", env), 32, seed=0, progress=False))
+    rnd = summarize(run_episodes(env, resolve("random", env), 32, seed=0, progress=False))
+    assert apf["success_rate"] >= 0.9 and rnd["success_rate"] <= 0.1
+
+
+def test_wilson_interval_known_values():
+    low, high = wilson(8, 10)
+    assert low == pytest.approx(0.4902, abs=1e-4) and high == pytest.approx(0.9433, abs=1e-4)
+    assert wilson(0, 100)[0] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_eval_command_writes_the_documented_json(tmp_path, capsys):
+    import json
+
+    from safeswarm.cli import main
+
+    out = tmp_path / "r.json"
+    assert main(["eval", "--policy", "apf", "--scenario", "single", "--episodes", "16", "--quiet",
+                 "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    for key in ("success_rate", "success_ci95", "precision_cm", "time_s", "collision_rate",
+                "collisions", "episodes", "scenario", "policy"):
+        assert key in data
+    assert set(data["collisions"]) >= {"drone_drone", "drone_obstacle", "drone_pedestrian"}
+    assert data["episodes"] == 16 and "episode success" in capsys.readouterr().out

@@ -1,0 +1,80 @@
+import pytest
+import yaml
+
+from safeswarm.cli import main
+from safeswarm.errors import SafeSwarmError
+from safeswarm.scenario import BUILTINS, from_dict, load, to_dict
+from safeswarm.scenario.io import load_yaml
+from safeswarm.scenario.spec import Scenario
+from safeswarm.world.layout import check_feasible
+
+
+def test_builtins_match_the_issue():
+    static, moving, crowd = load("static"), load("moving"), load("crowd")
+    assert static.n_drones == 4 and static.obstacles.count == 3 and static.pads.motion == ("static",)
+    assert 2.5 <= sum(static.drones.start_distance) / 2 <= 3.5
+    assert moving.pads.moving and moving.pads.speed == (0.1, 0.3)
+    assert crowd.n_drones == 8 and crowd.obstacles.count == 3 and crowd.pedestrians.count == 12
+    assert crowd.arena.size == (6.0, 6.0)
+    assert len(set(crowd.drones.models)) > 1  # drones with different dynamics
+    assert static.policy_hz == 25 and static.physics_hz >= 250
+
+
+@pytest.mark.parametrize("name", list(BUILTINS))
+def test_builtin_layouts_are_feasible(name):
+    assert check_feasible(load(name)) >= 0.95
+
+
+def test_yaml_round_trip(tmp_path):
+    sc = load("crowd")
+    path = tmp_path / "crowd2.yaml"
+    path.write_text(yaml.safe_dump(to_dict(sc)))
+    assert load(str(path)) == sc
+
+
+@pytest.mark.parametrize(
+    "data, message",
+    [
+        ({"pads": {"radius": -0.1}}, "pads.radius: must be > 0"),
+        ({"drones": {"count": 4}, "pads": {"count": 3}}, "pads.count: each drone needs its own pad"),
+        ({"drones": {"colour": "red"}}, "drones.colour: unknown field"),
+        ({"drones": {"models": ["cf9"]}}, "drones.models[0]: unknown model"),
+        ({"time_limit": "long"}, "time_limit: expected a number"),
+        ({"physics_hz": 100}, "physics_hz: must be >= 250"),
+        ({"obstacles": {"cylinders": 1, "fixed_cylinders": [[1.0, 1.0, 0.5, 2.0]]},
+          "drones": {"count": 1}, "pads": {"positions": [[1.2, 1.0]]}},
+         "pads.positions[0]: pad inside obstacle obstacles.fixed_cylinders[0]"),
+    ],
+)
+def test_bad_fields_name_the_field(data, message):
+    with pytest.raises(SafeSwarmError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        from_dict(Scenario, data).validate()
+
+
+def test_arena_too_small_is_refused():
+    sc = from_dict(Scenario, {"arena": {"size": [2.0, 2.0]}}).validate()
+    with pytest.raises(SafeSwarmError, match="arena too small to place everything"):
+        check_feasible(sc)
+
+
+def test_files(tmp_path):
+    with pytest.raises(SafeSwarmError, match="not found"):
+        load_yaml(tmp_path / "missing.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("drones: [1, 2\n")
+    with pytest.raises(SafeSwarmError, match="malformed YAML"):
+        load(str(bad))
+    with pytest.raises(SafeSwarmError, match="unknown name"):
+        load("nowhere")
+
+
+def test_cli_bad_input_exits_2(tmp_path, capsys):
+    assert main(["eval", "--scenario", "nowhere", "--episodes", "1"]) == 2
+    assert "unknown name" in capsys.readouterr().err
+    bad = tmp_path / "neg.yaml"
+    bad.write_text("pads:\n  radius: -1\n")
+    assert main(["scenario", "check", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "pads.radius" in err
+    assert main(["eval", "--policy", "nonsense", "--scenario", "single", "--episodes", "1"]) == 2
+    assert "unknown policy" in capsys.readouterr().err

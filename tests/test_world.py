@@ -1,0 +1,174 @@
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from helpers import fixed, place_drone, still
+from safeswarm.scenario import load
+from safeswarm.scenario.spec import Pads
+from safeswarm.world.pads import CIRCULAR, LINEAR, pad_motion
+from safeswarm.world.world import (BOUNDS, CRASHED, DRONE, FLOOR, LANDED, OBSTACLE, PAD,
+                                   PEDESTRIAN, World)
+
+
+def run(world, s, action, steps):
+    for _ in range(steps):
+        s, _ = world.step(s, action)
+    return s
+
+
+def test_hover_holds_position_within_1cm_for_5s():
+    world = World(still(load("static")), 2)
+    s = world.reset(jax.random.key(1))
+    p0 = np.asarray(world.drone_pos(s))
+    worst = 0.0
+    for _ in range(5 * 25):
+        s, _ = world.step(s, jnp.zeros((2, 4, 3)))
+        worst = max(worst, float(np.abs(np.asarray(world.drone_pos(s)) - p0).max()))
+    assert worst < 0.01, worst
+    assert np.all(np.asarray(s.status) == 0)
+
+
+def test_commanded_velocity_is_tracked():
+    world = World(fixed(starts=[(-1.0, -1.0, 1.0)], pads=[(2.0, 2.0)]), 1)
+    s = world.reset(jax.random.key(0))
+    cmd = jnp.array([[[0.5, -0.3, 0.2]]])
+    s = run(world, s, cmd, 50)
+    v = np.asarray(world.drone_vel(s))[0, 0]
+    np.testing.assert_allclose(v, [0.5, -0.3, 0.2], atol=0.02)
+    p = np.asarray(world.drone_pos(s))[0, 0]
+    travelled = p - np.array([-1.0, -1.0, 1.0])
+    # 2 s of command; the slewed start and the tracking lag cost at most ~0.3 s of travel.
+    assert np.all(np.abs(travelled - np.array([0.5, -0.3, 0.2]) * 2.0) <= np.abs([0.5, 0.3, 0.2]) * 0.3 + 0.01)
+
+
+def test_touchdown_on_own_pad_is_detected():
+    sc = fixed(starts=[(1.5, 1.5, 0.6)], pads=[(1.52, 1.49)])
+    world = World(sc, 1)
+    s = world.reset(jax.random.key(0))
+    for t in range(100):
+        s, _ = world.step(s, jnp.array([[[0.0, 0.0, -0.3]]]))
+        if int(s.status[0, 0]) != 0:
+            break
+    assert int(s.status[0, 0]) == LANDED and int(s.events[0, 0]) == 0
+    assert float(s.touchdown_error[0, 0]) == pytest.approx(np.hypot(0.02, 0.01), abs=0.01)
+    z = float(world.drone_pos(s)[0, 0, 2])
+    assert z == pytest.approx(sc.pads.height + sc.drones.height / 2, abs=1e-5)
+    assert 0 < int(s.touchdown_step[0, 0]) <= t + 1
+
+
+def test_landed_drone_rides_a_moving_pad():
+    pads = Pads(positions=((0.0, 0.0),), motion=("linear",), speed=(0.2, 0.2), amplitude=(0.5, 0.5))
+    sc = fixed(starts=[(0.0, 0.0, 0.4)], pads_spec=pads, pads=None)
+    world = World(sc, 1)
+    s = world.reset(jax.random.key(0))
+    for _ in range(200):
+        follow = jnp.concatenate([s.pad_vel[..., :2] + 1.5 * (s.pad_pos[..., :2] - world.drone_pos(s)[..., :2]),
+                                  jnp.full((1, 1, 1), -0.25)], -1)
+        s, _ = world.step(s, follow)
+        if int(s.status[0, 0]) != 0:
+            break
+    assert int(s.status[0, 0]) == LANDED
+    offset = np.asarray(world.drone_pos(s) - s.pad_pos)[0, 0, :2]
+    for _ in range(60):
+        s, _ = world.step(s, jnp.zeros((1, 1, 3)))
+        np.testing.assert_allclose(np.asarray(world.drone_pos(s) - s.pad_pos)[0, 0, :2], offset, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(world.drone_vel(s))[0, 0], np.asarray(s.pad_vel)[0, 0], atol=1e-5)
+    assert float(jnp.linalg.norm(s.pad_vel[0, 0])) == pytest.approx(0.2, abs=1e-5)
+
+
+@pytest.fixture(scope="module")
+def contact_world():
+    sc = fixed(n=2, starts=[(-2.0, -2.0, 1.0), (2.0, -2.0, 1.0)], pads=[(-2.0, 2.0), (2.0, 2.0)],
+               cylinders=[(0.0, 0.0, 0.3, 2.0)], boxes=[(0.0, -2.5, 0.2, 0.2, 2.0)], pedestrians=1)
+    world = World(sc, 1)
+    return world, world.reset(jax.random.key(0))
+
+
+@pytest.mark.parametrize(
+    "where, other, kind",
+    [
+        ((0.25, 0.0, 1.0), None, OBSTACLE),  # inside the cylinder's radius + drone radius
+        ((0.0, -2.26, 1.0), None, OBSTACLE),  # 4 cm from the box face
+        ((-0.5, 0.5, 1.0), (-0.45, 0.5, 1.0), DRONE),  # 5 cm apart
+        ((-1.0, 1.0, 0.01), None, FLOOR),
+        ((-2.0, 2.0 - 0.2, 0.05), None, PAD),  # against the side of its own pad
+        ((2.0, 2.0, 0.05), None, PAD),  # the other drone's pad
+        ((4.1, 0.0, 1.0), None, BOUNDS),
+        ("pedestrian", None, PEDESTRIAN),
+    ],
+)
+def test_constructed_overlaps_are_counted_by_kind(contact_world, where, other, kind):
+    world, s = contact_world
+    if where == "pedestrian":
+        s = place_drone(world, s, 0, (1.0, 1.0, 1.0))
+        s = s.replace(crowd=s.crowd.replace(pos=jnp.array([[[1.05, 1.0]]]), vel=jnp.zeros((1, 1, 2))))
+    else:
+        s = place_drone(world, s, 0, where)
+        if other is not None:
+            s = place_drone(world, s, 1, other)
+    s, _ = world.step(s, jnp.zeros((1, 2, 3)))
+    assert int(s.events[0, 0]) & kind, int(s.events[0, 0])
+    assert int(s.status[0, 0]) == CRASHED
+    if kind == DRONE:
+        assert int(s.events[0, 1]) & DRONE and int(s.status[0, 1]) == CRASHED
+    else:
+        assert int(s.events[0, 1]) == 0
+    # Counted, never resolved: the drone stays where it crashed.
+    before = np.asarray(world.drone_pos(s))[0, 0]
+    s, _ = world.step(s, jnp.ones((1, 2, 3)))
+    np.testing.assert_allclose(np.asarray(world.drone_pos(s))[0, 0], before, atol=1e-6)
+
+
+def test_pads_move_as_specified():
+    t = jnp.linspace(0.0, 20.0, 501)
+    origin = jnp.zeros((501, 2))
+    ones = jnp.ones(501)
+    for kind in (LINEAR, CIRCULAR):
+        pos, vel = pad_motion(t, origin, jnp.full(501, kind), 0.25 * ones, 0.6 * ones, 0.3 * ones, 0.1 * ones)
+        speed = np.linalg.norm(np.asarray(vel), axis=-1)
+        np.testing.assert_allclose(speed, 0.25, atol=1e-5)
+        r = np.linalg.norm(np.asarray(pos), axis=-1)
+        if kind == LINEAR:
+            assert r.max() <= 0.6 + 1e-5 and r.max() > 0.59
+            step = np.diff(np.asarray(pos), axis=0) / 0.04
+            np.testing.assert_allclose(np.linalg.norm(step, axis=-1)[speed[1:] > 0], 0.25, atol=0.03)
+        else:
+            np.testing.assert_allclose(r, 0.6, atol=1e-5)
+
+
+def test_pedestrians_walk_and_keep_clear():
+    sc = load("crowd")
+    world = World(sc, 4)
+    s = world.reset(jax.random.key(2))
+    speeds, min_gap = [], np.inf
+    for _ in range(150):
+        s, _ = world.step(s, jnp.zeros((4, 8, 3)))
+        v = np.linalg.norm(np.asarray(s.crowd.vel), axis=-1)
+        speeds.append(v)
+        p = np.asarray(s.crowd.pos)
+        d = np.linalg.norm(p[:, :, None] - p[:, None], axis=-1) + np.eye(12) * 9
+        min_gap = min(min_gap, d.min())
+    speeds = np.array(speeds)
+    pref = np.asarray(s.crowd.speed)
+    assert np.all(speeds <= 1.3 * pref[None] + 1e-5)
+    assert speeds[50:].mean() > 0.2  # even packed at 1 per 3 m^2 among pads, they keep moving
+    half = np.asarray(sc.arena.size) / 2
+    assert np.all(np.abs(np.asarray(s.crowd.pos)) <= half - sc.pedestrians.radius + 1e-5)
+    assert min_gap > sc.pedestrians.radius  # pushed apart: never more than half overlapped
+
+
+def test_pedestrians_in_open_space_walk_near_their_preferred_speed():
+    base = load("static")
+    sc = replace(base, pedestrians=replace(base.pedestrians, count=3)).validate()
+    world = World(sc, 8)
+    s = world.reset(jax.random.key(4))
+    speeds = []
+    for t in range(100):
+        s, _ = world.step(s, jnp.zeros((8, 4, 3)))
+        if t >= 50:
+            speeds.append(np.linalg.norm(np.asarray(s.crowd.vel), axis=-1))
+    ratio = np.mean(speeds) / float(np.mean(np.asarray(s.crowd.speed)))
+    assert 0.6 < ratio <= 1.3, ratio
