@@ -16,11 +16,15 @@ import jax.numpy as jnp
 from flax import struct
 from jax import Array
 
+from safeswarm.env import filter_log
 from safeswarm.env.metrics import EpisodeMetrics, episode_metrics
 from safeswarm.env.observation import ObsLayout, global_state, local_observation
 from safeswarm.env.reward import RewardTerms, reward_terms
+from safeswarm.safety.barriers import SafetyConfig
+from safeswarm.safety.filter import Filtered, Limits, filter_velocity
+from safeswarm.safety.sensing import sense
 from safeswarm.scenario.spec import Scenario
-from safeswarm.world.world import CRASHED, FLYING, LANDED, Geometry, World, WorldState
+from safeswarm.world.world import CRASHED, FLYING, LANDED, Geometry, World, WorldState, select_worlds
 
 
 @struct.dataclass
@@ -36,14 +40,21 @@ class StepInfo:
     terminated: Array  # (B,)
     truncated: Array  # (B,)
     final: EpisodeMetrics  # metrics of the episode that ended in each world (valid where done)
+    filtered: Filtered  # (B, N) what the safety filter did to the policy's command this step
 
 
 class LandingEnv:
-    def __init__(self, scenario: Scenario, n_worlds: int):
+    """`safety`: the CBF filter between the policy's command and the drones, or None for none."""
+
+    def __init__(self, scenario: Scenario, n_worlds: int, safety: SafetyConfig | None = None):
         self.scenario = scenario
         self.n_worlds = n_worlds
         self.n_agents = scenario.n_drones
-        self.world = World(scenario, n_worlds)
+        self.safety = safety
+        if safety is not None:
+            safety.validate()
+        self.limits = Limits.of(scenario)
+        self.world = World(scenario, n_worlds, log_size=filter_log.SIZE)
         self.layout = ObsLayout(scenario.sensing.k_obstacles, scenario.sensing.k_drones)
         self.obs_size = self.layout.size
         sc = scenario
@@ -76,40 +87,58 @@ class LandingEnv:
         s = self.world.reset_from(keys)
         return s, self.observe(s, self.world.geometry(s), s.status == FLYING)
 
-    def _step(self, s: WorldState, action: Array):
+    def _filter(self, s: WorldState, action: Array, alpha: Array | None) -> Filtered:
+        if self.safety is None:
+            zero = jnp.zeros(action.shape[:-1])
+            return Filtered(u=action, changed=zero > 0, correction=zero, infeasible=zero > 0, slack=zero,
+                            slack_event=zero > 0)
+        sc = self.scenario
+        solids, drones = sense(self.world, s, self.world.geometry(s), sc.sensing.k_obstacles, sc.sensing.k_drones)
+        return filter_velocity(jnp, self.safety, self.limits, self.world.drone_pos(s), action, solids, drones, alpha)
+
+    def _step(self, s: WorldState, action: Array, alpha: Array | None):
         sc = self.scenario
         flying_before = s.status == FLYING
-        s, g = self.world.step(s, action)
+        filtered = self._filter(s, action, alpha)
+        s, g = self.world.step(s, filtered.u)
         pos, vel = self.world.drone_pos(s), self.world.drone_vel(s)
         target = self._target(s)
         below = (pos[..., 2] < target[..., 2]) & (s.status == FLYING)
+        crashed = flying_before & (s.status == CRASHED)
         terms = reward_terms(sc.reward, pos - target, vel, g.obstacle_vec, g.obstacle_valid, below,
-                             flying_before & (s.status == CRASHED), flying_before & (s.status == LANDED),
-                             flying_before)
+                             crashed, flying_before & (s.status == LANDED), flying_before)
+        log = filter_log.update(s.log, flying_before, filtered.changed, filtered.correction, filtered.slack_event,
+                                crashed, s.step, sc.policy_hz)
+        s = s.replace(log=log)
         terminated = jnp.all(s.status != FLYING, axis=-1)
         truncated = (s.step >= sc.max_steps) & ~terminated
-        return s, g, terms, terminated, truncated
+        return s, g, terms, terminated, truncated, filtered
 
     @partial(jax.jit, static_argnums=0)
-    def step(self, s: WorldState, action: Array) -> tuple[WorldState, Observation, Array, Array, StepInfo]:
-        """One policy step with auto-reset; returns (state, obs, reward, done, info)."""
-        s, g, terms, terminated, truncated = self._step(s, action)
+    def step(self, s: WorldState, action: Array, alpha: Array | None = None
+             ) -> tuple[WorldState, Observation, Array, Array, StepInfo]:
+        """One policy step with auto-reset; returns (state, obs, reward, done, info).
+
+        action (B, N, 3): velocity commands (m/s); alpha (B, N, 3): class-K gains per constraint
+        kind for the safety filter (BarrierNet), or None for the configured ones.
+        """
+        s, g, terms, terminated, truncated, filtered = self._step(s, action, alpha)
         done = terminated | truncated
         final = episode_metrics(s, self.scenario.policy_hz, self.scenario.pads.radius)
         active = s.status == FLYING
         s_next = self.world.reset_where(s, done)
-        g = jax.tree.map(lambda new, old: jnp.where(done.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
-                         self.world.geometry(s_next), g)
+        g = select_worlds(done, self.world.geometry(s_next), g)
         active = jnp.where(done[:, None], s_next.status == FLYING, active)
         obs = self.observe(s_next, g, active)
-        info = StepInfo(terms=terms, terminated=terminated, truncated=truncated, final=final)
+        info = StepInfo(terms=terms, terminated=terminated, truncated=truncated, final=final, filtered=filtered)
         return s_next, obs, terms.total(), done, info
 
     @partial(jax.jit, static_argnums=0)
-    def step_once(self, s: WorldState, action: Array) -> tuple[WorldState, Observation, Array, Array, StepInfo]:
+    def step_once(self, s: WorldState, action: Array, alpha: Array | None = None
+                  ) -> tuple[WorldState, Observation, Array, Array, StepInfo]:
         """One policy step without reset: a finished world stays as it ended (for evaluation)."""
-        s, g, terms, terminated, truncated = self._step(s, action)
+        s, g, terms, terminated, truncated, filtered = self._step(s, action, alpha)
         final = episode_metrics(s, self.scenario.policy_hz, self.scenario.pads.radius)
         obs = self.observe(s, g, s.status == FLYING)
-        info = StepInfo(terms=terms, terminated=terminated, truncated=truncated, final=final)
+        info = StepInfo(terms=terms, terminated=terminated, truncated=truncated, final=final, filtered=filtered)
         return s, obs, terms.total(), terminated | truncated, info

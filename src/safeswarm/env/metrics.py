@@ -6,6 +6,7 @@ import jax.numpy as jnp
 from flax import struct
 from jax import Array
 
+from safeswarm.env import filter_log as fl
 from safeswarm.world.world import KINDS, LANDED, WorldState
 
 
@@ -19,6 +20,11 @@ class EpisodeMetrics:
     min_separation: Array  # (B, N) smallest clearance while flying (m)
     layout_ok: Array  # (B,) the random layout placed everything
     steps: Array  # (B,) policy steps the episode ran
+    flown: Array  # (B, N) policy steps the drone flew
+    filter_changed: Array  # (B, N) of those, steps where the safety filter changed the command
+    filter_correction: Array  # (B, N) summed size of its corrections (m/s)
+    slack_events: Array  # (B, N) steps where it had to give up a barrier
+    crash_explained: Array  # (B, N) the drone crashed within filter_log.WINDOW of a slack event
 
     @property
     def episode_success(self) -> Array:
@@ -35,4 +41,7 @@ def episode_metrics(s: WorldState, policy_hz: int, pad_radius: float) -> Episode
         error=jnp.where(landed, s.touchdown_error, jnp.nan),
         time=jnp.where(landed, s.touchdown_step / policy_hz, jnp.nan),
         collisions=kinds, min_separation=s.min_separation, layout_ok=s.layout.ok, steps=s.step,
+        flown=s.log[..., fl.FLOWN], filter_changed=s.log[..., fl.CHANGED],
+        filter_correction=s.log[..., fl.CORRECTION], slack_events=s.log[..., fl.EVENTS],
+        crash_explained=s.log[..., fl.EXPLAINED] > 0,
     )

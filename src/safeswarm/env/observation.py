@@ -57,18 +57,19 @@ def euler_from_quat(q: Array) -> Array:
     return jnp.stack([roll, pitch, yaw], -1)
 
 
-def nearest(vec: Array, vel: Array, valid: Array, k: int) -> Array:
-    """The k nearest of M neighbours as (..., k, 7) rows [vec, vel, mask]; missing rows are 0."""
+def nearest(vec: Array, features: Array, valid: Array, k: int) -> Array:
+    """The k nearest of M neighbours as (..., k, 3 + F + 1) rows [vec, features, mask], nearest
+    first; missing rows are 0. vec (..., M, 3), features (..., M, F), valid (..., M)."""
     m = vec.shape[-2]
     dist = jnp.where(valid, jnp.linalg.norm(vec, axis=-1), jnp.inf)
     if m < k:  # fewer neighbours than slots: pad with invalid rows
         pad = [(0, 0)] * (vec.ndim - 2) + [(0, k - m), (0, 0)]
-        vec, vel = jnp.pad(vec, pad), jnp.pad(vel, pad)
+        vec, features = jnp.pad(vec, pad), jnp.pad(features, pad)
         dist = jnp.pad(dist, pad[:-1], constant_values=jnp.inf)
     _, idx = jax.lax.top_k(-dist, k)
     take = lambda x: jnp.take_along_axis(x, idx[..., None], axis=-2)
     mask = jnp.isfinite(jnp.take_along_axis(dist, idx, axis=-1))[..., None]
-    return jnp.concatenate([take(vec), take(vel), mask], -1) * mask
+    return jnp.concatenate([take(vec), take(features), mask], -1) * mask
 
 
 def local_observation(layout: ObsLayout, pos: Array, vel: Array, quat: Array, target: Array,

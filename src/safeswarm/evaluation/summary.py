@@ -37,6 +37,27 @@ def summarize(m: dict[str, np.ndarray], seed: int = 0) -> dict:
         "min_separation_m": float(sep.min()) if sep.size else None,
         "mean_min_separation_m": float(sep.mean()) if sep.size else None,
         "layout_failures": int((~m["layout_ok"]).sum()),
+        "filter": _filter_summary(m),
+    }
+
+
+def _filter_summary(m: dict[str, np.ndarray]) -> dict:
+    """What the safety filter did, per episode and overall (all zero without a filter)."""
+    flown = m["flown"].sum()
+    changed = m["filter_changed"].sum()
+    ped = m["collisions"][..., list(KINDS).index("drone_pedestrian")]
+    return {
+        "intervention_rate": float(changed / flown) if flown else 0.0,
+        "mean_correction_m_s": float(m["filter_correction"].sum() / changed) if changed else 0.0,
+        "slack_events": int(m["slack_events"].sum()),
+        "episodes_with_slack_events": int((m["slack_events"].sum(axis=1) > 0).sum()),
+        "per_episode": {
+            "interventions": m["filter_changed"].sum(axis=1).astype(int).tolist(),
+            "correction_m_s": np.round(m["filter_correction"].sum(axis=1), 4).tolist(),
+            "slack_events": m["slack_events"].sum(axis=1).astype(int).tolist(),
+        },
+        "pedestrian_collisions": int(ped.sum()),
+        "pedestrian_collisions_after_slack_event": int((ped & m["crash_explained"]).sum()),
     }
 
 
@@ -60,6 +81,9 @@ def format_table(s: dict) -> str:
         ("collisions", ", ".join(f"{k} {v}" for k, v in s["collisions"].items())),
         ("timeouts (drones)", str(s["timeouts"])),
         ("min separation", f"{_fmt(s['min_separation_m'], 100, 1)} cm"),
+        ("filter", "changed {:.1f} % of commands, by {:.3f} m/s; slack events {} in {} episodes".format(
+            s["filter"]["intervention_rate"] * 100, s["filter"]["mean_correction_m_s"],
+            s["filter"]["slack_events"], s["filter"]["episodes_with_slack_events"])),
     ]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)

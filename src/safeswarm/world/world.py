@@ -51,6 +51,7 @@ class WorldState:
     key: Array  # (B,) PRNG keys
     next_layout: Layout  # (B, ...) the layout each world's next episode will use
     tick: Array  # () steps since the first reset; picks the slice of next_layout to renew
+    log: Array  # (B, N, L) per-episode counters kept by the environment; zeroed at every reset
 
 
 @struct.dataclass
@@ -65,6 +66,23 @@ class Geometry:
     drone_valid: Array  # (B, N, N) False on the diagonal
 
 
+def select_worlds(done: Array, new, old):
+    """Per world, `new` where done (B,) else `old`, over any pytree whose leaves lead with B.
+
+    Leaves without the batch axis (counters, PRNG keys) keep their old value.
+    """
+    b = done.shape[0]
+
+    def pick(n, o):
+        if not hasattr(n, "ndim") or n.ndim == 0 or n.shape[0] != b:
+            return o
+        if jax.dtypes.issubdtype(n.dtype, jax.dtypes.prng_key):
+            return o
+        return jnp.where(done.reshape((-1,) + (1,) * (n.ndim - 1)), n, o)
+
+    return jax.tree.map(pick, new, old)
+
+
 def _strong(x):
     if not hasattr(x, "dtype") or jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
         return x
@@ -72,9 +90,10 @@ def _strong(x):
 
 
 class World:
-    def __init__(self, scenario: Scenario, n_worlds: int):
+    def __init__(self, scenario: Scenario, n_worlds: int, log_size: int = 0):
         self.scenario = scenario
         self.n_worlds = n_worlds
+        self.log_size = log_size
         self.n = scenario.n_drones
         models = [scenario.drones.model_of(i) for i in range(self.n)]
         self.models = models
@@ -88,6 +107,10 @@ class World:
         first_pad = sc.obstacles.cylinders + sc.obstacles.boxes + sc.pedestrians.count
         own[np.arange(self.n), first_pad + np.arange(self.n)] = True
         self._own_pad = own
+        # What each solid is, in Geometry's order (cylinders, boxes, pedestrians, pads).
+        kinds = np.zeros(self.n_obstacles, np.int32)
+        kinds[sc.obstacles.cylinders + sc.obstacles.boxes:first_pad] = 1
+        self.solid_is_pedestrian = kinds.astype(bool)
         chunk = max(1, n_worlds // 16)
         self._chunk = chunk if n_worlds % chunk == 0 else n_worlds
 
@@ -143,7 +166,7 @@ class World:
             events=jnp.zeros((b, n), jnp.int32), touchdown_step=jnp.full((b, n), -1, jnp.int32),
             touchdown_error=jnp.full((b, n), jnp.nan), min_separation=jnp.full((b, n), jnp.inf),
             queue=jnp.zeros((b, sc.sensing.action_latency, n, 3)), key=run_keys,
-            next_layout=next_layout, tick=tick,
+            next_layout=next_layout, tick=tick, log=jnp.zeros((b, n, self.log_size)),
         )
         # Strong dtypes everywhere: a weakly typed leaf would make `step` compile twice.
         return jax.tree.map(_strong, state)
@@ -159,14 +182,7 @@ class World:
         fresh = self._build(s.next_layout, s.next_layout, split[1], s.tick)
         s = s.replace(key=split[0])
 
-        def pick(new, old):
-            if not hasattr(new, "ndim") or new.ndim == 0 or new.shape[0] != self.n_worlds:
-                return old
-            if jax.dtypes.issubdtype(new.dtype, jax.dtypes.prng_key):
-                return old
-            return jnp.where(done.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
-
-        s = jax.tree.map(pick, fresh, s)
+        s = select_worlds(done, fresh, s)
         chunk = self._chunk
         begin = (s.tick % (self.n_worlds // chunk)) * chunk
         keys = jax.lax.dynamic_slice_in_dim(split[2], begin, chunk)

@@ -1,0 +1,132 @@
+"""The safety filter's constraints: one definition for every backend (numpy or jax.numpy as `xp`).
+
+Each drone builds its rows from what it observes: the closest point of each of its k nearest
+solids (static obstacles, other pads, pedestrians) with that solid's velocity, and the relative
+position of each of its k nearest drones with their velocity and whether they still fly (and so
+run this same filter). Rows are `a·u ≥ b` on the drone's commanded velocity u.
+
+Discrete time, so the guarantee holds at the policy step dt, not only as dt → 0. For a solid
+(convex, translating with velocity w) let D(p) be the squared distance from the drone centre to
+it and h = D − R², R = r_drone + margin. D is convex with gradient −2d (d: the closest point
+minus the drone), so after a step of relative displacement dt·(u − w)
+
+    h⁺ ≥ h − 2·dt·dᵀ(u − w)          (first-order bound of a convex function)
+
+and requiring the right side ≥ (1 − γ)·h gives h⁺ ≥ (1 − γ)·h: the row  dᵀu ≤ γh/(2dt) + dᵀw.
+A pedestrian or a cylinder is a solid of finite height, so above it the row acts on the vertical
+speed only; a box is a solid like any other (its rounded distance).
+
+Drone–drone uses the downwash-stretched ellipsoid h = ΔpᵀE⁻²Δp − 1 (E = diag(ρ, ρ, sρ),
+ρ = 2·r_drone + margin), again convex in Δp. Two flying drones each take half of the decrease
+(γ/2), so their two rows add up to the pair's; a landed or crashed drone does not move out of the
+way, so its neighbour takes it all, with its velocity (a landed drone rides its pad).
+
+Walls, floor and ceiling are axis-aligned barriers, exactly representable as bounds on u: they
+tighten the speed box instead of adding rows (u_z ≥ −γ(z − z_min)/dt, …).
+
+γ = α·dt with α the class-K gain in 1/s, per kind of constraint; with BarrierNet the policy
+chooses α in [α_min, α_max] (`alpha_from_logits`). The margin covers the controller's tracking
+lag: the drone moves by its actual velocity, which trails the command.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from safeswarm.errors import SafeSwarmError
+
+STATIC, PEDESTRIAN, DRONE = 0, 1, 2  # constraint kinds, the columns of α
+KIND_NAMES = ("static", "pedestrian", "drone")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    margin: float = 0.1
+    """m added to every safety radius (solids, drones, walls), for the tracking lag."""
+    alpha_static: float = 2.0
+    """1/s, class-K gain for obstacles, other pads, walls, floor and ceiling."""
+    alpha_pedestrian: float = 2.0
+    """1/s, class-K gain for pedestrians."""
+    alpha_drone: float = 2.0
+    """1/s, class-K gain for other drones (split between two flying drones)."""
+    alpha_min: float = 0.5
+    """1/s, lower end of the gains a policy may choose (BarrierNet)."""
+    alpha_max: float = 6.0
+    """1/s, upper end of the gains a policy may choose."""
+    downwash_stretch: float = 3.0
+    """Vertical semi-axis of the drone-drone ellipsoid over its horizontal one."""
+    slack_weight: float = 1e4
+    """Penalty on the barrier rows' slack in the infeasible fallback."""
+    slack_event: float = 1e-3
+    """m/s of slack above which a step counts as an infeasibility event."""
+    change_threshold: float = 1e-3
+    """m/s of correction above which the filter counts as having changed the action."""
+
+    def validate(self, path: str = "safety") -> None:
+        for f in fields(self):
+            if not getattr(self, f.name) >= 0:
+                raise SafeSwarmError(f"{path}.{f.name}: must be >= 0 (got {getattr(self, f.name)})")
+        if not 0 < self.alpha_min <= self.alpha_max:
+            raise SafeSwarmError(f"{path}.alpha_min: must be > 0 and <= alpha_max (got {self.alpha_min})")
+        if self.downwash_stretch < 1:
+            raise SafeSwarmError(f"{path}.downwash_stretch: must be >= 1 (got {self.downwash_stretch})")
+
+    def alphas(self) -> np.ndarray:
+        return np.array([self.alpha_static, self.alpha_pedestrian, self.alpha_drone], np.float32)
+
+
+def alpha_from_logits(xp, cfg: SafetyConfig, logits):
+    """BarrierNet: the class-K gains (..., 3) a policy's extra outputs stand for, in [α_min, α_max]."""
+    return cfg.alpha_min + (cfg.alpha_max - cfg.alpha_min) / (1.0 + xp.exp(-logits))
+
+
+def _norm(xp, v):
+    n2 = xp.sum(v * v, axis=-1)
+    return xp.sqrt(xp.where(n2 > 1e-18, n2, 1.0)), n2 > 1e-18
+
+
+def solid_rows(xp, cfg: SafetyConfig, dt: float, drone_radius: float, vec, vel, kind, mask, alpha):
+    """Rows for k solids: vec (..., k, 3) closest point − drone, vel (..., k, 3) the solid's
+    velocity, kind (..., k) STATIC or PEDESTRIAN, mask (..., k); alpha (..., 3) per kind."""
+    radius = drone_radius + cfg.margin
+    d2 = xp.sum(vec * vec, axis=-1)
+    h = d2 - radius * radius
+    gain = xp.where(kind == PEDESTRIAN, alpha[..., PEDESTRIAN:PEDESTRIAN + 1], alpha[..., STATIC:STATIC + 1])
+    gamma = xp.minimum(gain * dt, 1.0)
+    n, ok = _norm(xp, vec)
+    # dᵀu ≤ γh/(2dt) + dᵀw, as (−d/|d|)·u ≥ −(γh/(2dt) + dᵀw)/|d|
+    a = -vec / n[..., None]
+    b = -(gamma * h / (2 * dt) + xp.sum(vec * vel, axis=-1)) / n
+    return a, b, mask & ok, h
+
+
+def drone_rows(xp, cfg: SafetyConfig, dt: float, drone_radius: float, vec, vel, flying, mask, alpha):
+    """Rows for k drones: vec (..., k, 3) other − own position, vel (..., k, 3) the other's
+    velocity, flying (..., k) the other still flies (and filters), mask (..., k)."""
+    rho = 2 * drone_radius + cfg.margin
+    inv = np.array([1.0, 1.0, 1.0 / cfg.downwash_stretch ** 2], np.float32) / rho ** 2  # E⁻²
+    dp = -vec
+    g = dp * inv
+    h = xp.sum(dp * g, axis=-1) - 1.0
+    gamma = xp.minimum(alpha[..., DRONE:DRONE + 1] * dt, 1.0)
+    share = xp.where(flying, 0.5, 1.0)
+    # 2dt·gᵀ(u − w) ≥ −γ·share·h, w = 0 for a flying (cooperating) neighbour
+    w = xp.where(flying[..., None], 0.0, vel)
+    n, ok = _norm(xp, g)
+    a = g / n[..., None]
+    b = (-share * gamma * h / (2 * dt) + xp.sum(g * w, axis=-1)) / n
+    return a, b, mask & ok, h
+
+
+def bounds(xp, cfg: SafetyConfig, dt: float, pos, alpha, half_size, ceiling: float, drone_half_height: float,
+           max_speed: float):
+    """The speed box tightened by the walls, the floor and the ceiling: lo, hi (..., 3)."""
+    gamma = xp.minimum(alpha[..., STATIC:STATIC + 1] * dt, 1.0)
+    m = cfg.margin
+    low = np.array([-half_size[0] + m, -half_size[1] + m, drone_half_height + m], np.float32)
+    high = np.array([half_size[0] - m, half_size[1] - m, ceiling - drone_half_height - m], np.float32)
+    lo = xp.clip(-gamma * (pos - low) / dt, -max_speed, max_speed)
+    hi = xp.clip(gamma * (high - pos) / dt, -max_speed, max_speed)
+    return lo, xp.maximum(hi, lo)

@@ -1,0 +1,78 @@
+"""The safety filter as one call: constraints from what a drone senses, then the exact QP.
+
+`filter_velocity` is array-namespace generic: the JAX environment calls it with jax.numpy, the
+PyBullet backend and the ground station with numpy, and both compute the same thing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from safeswarm.safety.barriers import PEDESTRIAN, SafetyConfig, bounds, drone_rows, solid_rows
+from safeswarm.safety.qp import solve
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What the filter needs of the scenario: rates, sizes, the arena and the speed limit."""
+
+    dt: float
+    drone_radius: float
+    drone_half_height: float
+    half_size: tuple[float, float]
+    ceiling: float
+    max_speed: float
+
+    @classmethod
+    def of(cls, scenario) -> "Limits":
+        sc = scenario
+        return cls(dt=sc.dt, drone_radius=sc.drones.radius, drone_half_height=sc.drones.height / 2,
+                   half_size=(sc.arena.size[0] / 2, sc.arena.size[1] / 2), ceiling=sc.arena.ceiling,
+                   max_speed=sc.max_speed)
+
+
+class Sensed(NamedTuple):
+    """A drone's k nearest neighbours of one sort; leading axes are free."""
+
+    vec: Any  # (..., k, 3) closest point (solid) or position (drone) minus the drone's position
+    vel: Any  # (..., k, 3) their velocity, world frame
+    tag: Any  # (..., k) solids: STATIC or PEDESTRIAN; drones: still flying
+    mask: Any  # (..., k) the slot holds a neighbour
+
+
+class Filtered(NamedTuple):
+    u: Any  # (..., 3) the command sent to the drone
+    changed: Any  # (...,) the filter moved the command by more than cfg.change_threshold
+    correction: Any  # (...,) ‖u − u_nominal‖ (m/s)
+    infeasible: Any  # (...,) the hard constraints had no solution (the braking fallback flew)
+    slack: Any  # (...,) largest violation of a barrier row by u (m/s)
+    slack_event: Any  # (...,) slack above cfg.slack_event: a barrier was given up, logged
+
+
+def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: Sensed, drones: Sensed,
+                    alpha=None) -> Filtered:
+    """The command closest to `u_nominal` (..., 3) that keeps every barrier; `alpha` (..., 3)
+    overrides the configured class-K gains (BarrierNet)."""
+    if alpha is None:
+        alpha = xp.broadcast_to(xp.asarray(cfg.alphas()), u_nominal.shape)
+    sa, sb, sm, _ = solid_rows(xp, cfg, lim.dt, lim.drone_radius, solids.vec, solids.vel, solids.tag,
+                               solids.mask, alpha)
+    da, db, dm, _ = drone_rows(xp, cfg, lim.dt, lim.drone_radius, drones.vec, drones.vel, drones.tag,
+                               drones.mask, alpha)
+    lo, hi = bounds(xp, cfg, lim.dt, pos, alpha, lim.half_size, lim.ceiling, lim.drone_half_height, lim.max_speed)
+    a = xp.concatenate([sa, da], axis=-2)
+    b = xp.concatenate([sb, db], axis=-1)
+    valid = xp.concatenate([sm, dm], axis=-1)
+    # The nominal command is first brought into the speed limit the world applies anyway;
+    # everything after that is the QP's, and nothing clips its answer.
+    u_nom = xp.clip(u_nominal, -lim.max_speed, lim.max_speed)
+    # Out of options, a drone gives up a pedestrian's barrier before an obstacle's or a drone's:
+    # those it can always keep by stopping, a pedestrian may be faster than it.
+    yielding = xp.concatenate([solids.tag == PEDESTRIAN, xp.zeros_like(dm)], axis=-1)
+    sol = solve(xp, u_nom, a, b, valid, lo, hi, yielding=yielding, slack_weight=cfg.slack_weight)
+    correction = xp.sqrt(xp.sum((sol.u - u_nom) ** 2, axis=-1))
+    return Filtered(u=sol.u, changed=correction > cfg.change_threshold, correction=correction,
+                    infeasible=sol.infeasible, slack=sol.slack, slack_event=sol.slack > cfg.slack_event)
