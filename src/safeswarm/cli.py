@@ -41,11 +41,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     sc = load(args.scenario)
     check_feasible(sc)
-    env = LandingEnv(sc, min(args.batch, args.episodes))
+    env = LandingEnv(sc, min(args.batch, args.episodes), _safety(args.safety))
     policy = resolve(args.policy, env)
     metrics = run_episodes(env, policy, args.episodes, args.seed, progress=not args.quiet)
     summary = summarize(metrics, args.seed)
-    print(f"policy {args.policy} on scenario {sc.name} (backend {args.backend}, seed {args.seed})")
+    print(f"policy {args.policy} on scenario {sc.name} (safety {args.safety}, backend {args.backend}, "
+          f"seed {args.seed})")
     print(format_table(summary))
     if args.json:
         import crazyflow
@@ -54,11 +55,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
         from safeswarm import __version__
 
         result = {**summary, "scenario": sc.name, "scenario_spec": to_dict(sc), "policy": args.policy,
-                  "backend": args.backend, "seed": args.seed,
+                  "safety": args.safety, "backend": args.backend, "seed": args.seed,
                   "versions": {"safeswarm": __version__, "crazyflow": crazyflow.__version__, "jax": jax.__version__}}
         _write_json(args.json, _finite(result))
         print(f"wrote {args.json}")
     return 0
+
+
+def _safety(name: str):
+    from safeswarm.safety import SafetyConfig
+
+    return SafetyConfig() if name == "cbf" else None
 
 
 def _finite(x):
@@ -89,6 +96,24 @@ def cmd_bench_env(args: argparse.Namespace) -> int:
                   flush=True)
     if args.json:
         _write_json(args.json, {"scenario": sc.name, "rows": rows})
+    return 0
+
+
+def cmd_bench_filter(args: argparse.Namespace) -> int:
+    from safeswarm.bench.filter_bench import bench_env_filter, bench_qp
+    from safeswarm.scenario import load
+
+    sc = load(args.scenario)
+    rows = sc.sensing.k_obstacles + sc.sensing.k_drones
+    qp = bench_qp(args.batch, rows, args.seconds)
+    print(f"QP: batch {qp['batch']}, {rows} barrier rows + speed box: {qp['forward_ms']:.1f} ms "
+          f"= {qp['qps']:,.0f} QPs/s; forward + backward {qp['forward_backward_ms']:.1f} ms", flush=True)
+    env = bench_env_filter(sc, args.worlds, args.seconds)
+    print(f"environment ({sc.name}, {env['worlds']} worlds x {env['drones']} drones, APF policy): "
+          f"step {env['step_ms_off']:.1f} ms without the filter, {env['step_ms_on']:.1f} ms with it "
+          f"(overhead {env['overhead'] * 100:.0f} %)")
+    if args.json:
+        _write_json(args.json, {"scenario": sc.name, "qp": qp, "env": env})
     return 0
 
 
@@ -130,6 +155,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=_positive_int, default=1000, help="episodes (default: 1000)")
     ev.add_argument("--seed", type=int, default=0, help="evaluation seed (default: 0)")
     ev.add_argument("--batch", type=_positive_int, default=1000, help="episodes run at once (default: 1000)")
+    ev.add_argument("--safety", choices=["cbf", "none"], default="cbf",
+                    help="the CBF safety filter between policy and drones, or none (default: cbf)")
     ev.add_argument("--backend", choices=["jax"], default="jax", help="simulator (default: jax)")
     ev.add_argument("--json", help="also write the results to this JSON file")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -146,6 +173,15 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--seconds", type=float, default=3.0, help="timing window per measurement")
     be.add_argument("--json", help="also write the figures to this JSON file")
     be.set_defaults(func=cmd_bench_env)
+    bf = bsub.add_parser("filter", help="safety-filter QP throughput and its cost in the environment",
+                         description="QPs per second of the exact CBF-QP at one batch size, and the "
+                                     "environment's step time with the filter off and on, same run.")
+    bf.add_argument("--scenario", default="static", help="built-in name or YAML file (default: static)")
+    bf.add_argument("--batch", type=_positive_int, default=4096, help="QPs solved at once (default: 4096)")
+    bf.add_argument("--worlds", type=_positive_int, default=1024, help="worlds for the step timing (default: 1024)")
+    bf.add_argument("--seconds", type=float, default=5.0, help="timing window per measurement")
+    bf.add_argument("--json", help="also write the figures to this JSON file")
+    bf.set_defaults(func=cmd_bench_filter)
 
     scn = sub.add_parser("scenario", help="list, show or check scenarios",
                          description="list: the built-ins; show: the resolved fields as YAML; "

@@ -12,7 +12,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from safeswarm.safety.barriers import PEDESTRIAN, SafetyConfig, bounds, drone_rows, solid_rows
-from safeswarm.safety.qp import solve
+from safeswarm.safety.qp import solve, solve_sparse
 
 
 @dataclass(frozen=True)
@@ -53,9 +53,11 @@ class Filtered(NamedTuple):
 
 
 def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: Sensed, drones: Sensed,
-                    alpha=None) -> Filtered:
+                    alpha=None, differentiable: bool = False) -> Filtered:
     """The command closest to `u_nominal` (..., 3) that keeps every barrier; `alpha` (..., 3)
-    overrides the configured class-K gains (BarrierNet)."""
+    overrides the configured class-K gains (BarrierNet). `differentiable` solves every problem
+    of the batch (JAX can then differentiate through it) instead of only those whose nominal
+    command breaks a barrier (the same answers, several times faster)."""
     if alpha is None:
         alpha = xp.broadcast_to(xp.asarray(cfg.alphas()), u_nominal.shape)
     sa, sb, sm, _ = solid_rows(xp, cfg, lim.dt, lim.drone_radius, solids.vec, solids.vel, solids.tag,
@@ -72,7 +74,8 @@ def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: 
     # Out of options, a drone gives up a pedestrian's barrier before an obstacle's or a drone's:
     # those it can always keep by stopping, a pedestrian may be faster than it.
     yielding = xp.concatenate([solids.tag == PEDESTRIAN, xp.zeros_like(dm)], axis=-1)
-    sol = solve(xp, u_nom, a, b, valid, lo, hi, yielding=yielding, slack_weight=cfg.slack_weight)
+    sol = (solve if differentiable else solve_sparse)(xp, u_nom, a, b, valid, lo, hi, yielding=yielding,
+                                                      slack_weight=cfg.slack_weight)
     correction = xp.sqrt(xp.sum((sol.u - u_nom) ** 2, axis=-1))
     return Filtered(u=sol.u, changed=correction > cfg.change_threshold, correction=correction,
                     infeasible=sol.infeasible, slack=sol.slack, slack_event=sol.slack > cfg.slack_event)

@@ -214,18 +214,30 @@ def _exact(xp, u0, ax, ay, az, b_t, live_t, lo_t, hi_t, tol: float, dual_tol: fl
     return [xp.sum(xp.where(chosen, cand[k], 0.0), axis=0) for k in range(3)], infeasible
 
 
-def solve(xp, u_nom, a, b, valid, lo, hi, brake=None, yielding=None, tol: float = 1e-6,
-          dual_tol: float = 1e-5, slack_weight: float = 1e4, newton_iters: int = 16) -> QPSolution:
-    """Filter u_nom (..., 3) through barrier rows a (..., m, 3), b (..., m) where valid (..., m),
-    and the box lo ≤ u ≤ hi (..., 3), with lo ≤ hi.
+def _core(xp, u0, a_t, b_t, live_t, lo_t, hi_t, target, yield_t, tol, dual_tol, slack_weight, newton_iters):
+    """The whole filter in the batch-last layout: u (3, n), infeasible (n,), slack (n,)."""
+    ax, ay, az = a_t[0], a_t[1], a_t[2]  # (m, n) each
+    hard, infeasible = _exact(xp, u0, ax, ay, az, b_t, live_t, lo_t, hi_t, tol, dual_tol)
 
-    Where that has no solution: the softened problem toward `brake` (..., 3; default 0, hover),
-    and then, if `yielding` (..., m) marks rows that may be given up first, the exact projection
-    of that answer onto the other rows, so that only the yielding rows are violated when that
-    is possible.
-    """
-    lead = u_nom.shape[:-1]
-    m = a.shape[-2]
+    def fallback():
+        soft = _soft(xp, (ax, ay, az), b_t, live_t, lo_t, hi_t, target, slack_weight, newton_iters)
+        if yield_t is None:
+            return soft
+        keep = live_t & ~yield_t
+        drop = lambda x: xp.where(keep, x, 0.0)  # a yielded row becomes 0·u ≥ −1, like a dead one
+        firm, still = _exact(xp, xp.stack(soft), drop(ax), drop(ay), drop(az), xp.where(keep, b_t, -1.0), keep,
+                             lo_t, hi_t, tol, dual_tol)
+        return [xp.where(still, s_, f_) for s_, f_ in zip(soft, firm)]
+
+    soft = _when(xp, xp.any(infeasible), fallback, hard)
+    u = xp.stack([xp.where(infeasible, s_, h_) for s_, h_ in zip(soft, hard)])
+    slack = xp.maximum(xp.max(xp.where(live_t, b_t - (ax * u[0] + ay * u[1] + az * u[2]), 0.0), axis=0), 0.0)
+    return u, infeasible, slack
+
+
+def _layout(xp, u_nom, a, b, valid, lo, hi, brake, yielding):
+    """Unit rows, dead rows neutralised, everything batch-last: the arguments of `_core`."""
+    lead, m = u_nom.shape[:-1], a.shape[-2]
     n = int(np.prod(lead)) if lead else 1
     norm2 = xp.sum(a * a, axis=-1)
     live = valid & (norm2 > 1e-18)
@@ -233,31 +245,73 @@ def solve(xp, u_nom, a, b, valid, lo, hi, brake=None, yielding=None, tol: float 
     # A dead row becomes 0·u ≥ −1: always satisfied, never active.
     a_unit = xp.where(live[..., None], a / scale[..., None], 0.0)
     b_unit = xp.where(live, b / scale, -1.0)
-    # Batch last, components first: (n, 3) -> (3, n), (n, m, 3) -> (3, m, n).
     flat = lambda x, tail: xp.reshape(x, (n,) + tail)
     u0 = flat(u_nom, (3,)).T
-    a_t = xp.transpose(flat(a_unit, (m, 3)), (2, 1, 0))
-    b_t, live_t = flat(b_unit, (m,)).T, flat(live, (m,)).T
-    lo_t, hi_t = flat(lo, (3,)).T, flat(hi, (3,)).T
-    ax, ay, az = a_t[0], a_t[1], a_t[2]  # (m, n) each
-
-    hard, infeasible = _exact(xp, u0, ax, ay, az, b_t, live_t, lo_t, hi_t, tol, dual_tol)
     target = xp.zeros_like(u0) if brake is None else flat(brake, (3,)).T
+    yield_t = None if yielding is None else flat(yielding, (m,)).T
+    return (u0, xp.transpose(flat(a_unit, (m, 3)), (2, 1, 0)), flat(b_unit, (m,)).T, flat(live, (m,)).T,
+            flat(lo, (3,)).T, flat(hi, (3,)).T, target, yield_t)
 
-    def fallback():
-        soft = _soft(xp, (ax, ay, az), b_t, live_t, lo_t, hi_t, target, slack_weight, newton_iters)
-        if yielding is None:
-            return soft
-        keep = live_t & ~flat(yielding, (m,)).T
-        drop = lambda x: xp.where(keep, x, 0.0)  # a yielded row becomes 0·u ≥ −1, like a dead one
-        firm, still = _exact(xp, xp.stack(soft), drop(ax), drop(ay), drop(az), xp.where(keep, b_t, -1.0), keep,
-                             lo_t, hi_t, tol, dual_tol)
-        return [xp.where(still, s_, f_) for s_, f_ in zip(soft, firm)]
 
-    soft = _when(xp, xp.any(infeasible), fallback, hard)
-    u = xp.stack([xp.where(infeasible, s, h) for s, h in zip(soft, hard)])  # (3, n)
-    slack = xp.max(xp.where(live_t, b_t - (ax * u[0] + ay * u[1] + az * u[2]), 0.0), axis=0)
-    slack = xp.maximum(slack, 0.0)
-    back = lambda x: xp.reshape(x.T, lead + (3,))
-    return QPSolution(u=back(u).astype(u_nom.dtype), infeasible=xp.reshape(infeasible, lead),
+def _result(xp, u, infeasible, slack, u_nom) -> QPSolution:
+    lead = u_nom.shape[:-1]
+    return QPSolution(u=xp.reshape(u.T, lead + (3,)).astype(u_nom.dtype), infeasible=xp.reshape(infeasible, lead),
                       slack=xp.reshape(slack, lead).astype(u_nom.dtype))
+
+
+def solve(xp, u_nom, a, b, valid, lo, hi, brake=None, yielding=None, tol: float = 1e-6,
+          dual_tol: float = 1e-5, slack_weight: float = 1e4, newton_iters: int = 16) -> QPSolution:
+    """Filter u_nom (..., 3) through barrier rows a (..., m, 3), b (..., m) where valid (..., m),
+    and the box lo ≤ u ≤ hi (..., 3), with lo ≤ hi. Differentiable under JAX.
+
+    Where that has no solution: the softened problem toward `brake` (..., 3; default 0, hover),
+    and then, if `yielding` (..., m) marks rows that may be given up first, the exact projection
+    of that answer onto the other rows, so that only the yielding rows are violated when that
+    is possible.
+    """
+    args = _layout(xp, u_nom, a, b, valid, lo, hi, brake, yielding)
+    return _result(xp, *_core(xp, *args, tol, dual_tol, slack_weight, newton_iters), u_nom)
+
+
+def solve_sparse(xp, u_nom, a, b, valid, lo, hi, brake=None, yielding=None, capacity: float = 0.09,
+                 tol: float = 1e-6, dual_tol: float = 1e-5, slack_weight: float = 1e4,
+                 newton_iters: int = 16) -> QPSolution:
+    """`solve`, same answers, for batches where most nominal commands already satisfy every row
+    (then the nominal command is the optimum): only the others are solved, gathered in chunks of
+    `capacity` × batch. Forward only (JAX cannot differentiate its loop); the environment's path.
+    """
+    u0, a_t, b_t, live_t, lo_t, hi_t, target, yield_t = _layout(xp, u_nom, a, b, valid, lo, hi, brake, yielding)
+    n = u0.shape[-1]
+    margin = xp.where(live_t, _dot(a_t, u0) - b_t, 0.0)
+    in_box = xp.all((u0 >= lo_t) & (u0 <= hi_t), axis=0)
+    need = ~(in_box & xp.all(margin >= 0.0, axis=0))
+    zero = xp.zeros((n,), dtype=u0.dtype)
+    rest = (tol, dual_tol, slack_weight, newton_iters)
+    if xp is np:
+        cols = np.flatnonzero(need)
+        u, infeasible, slack = u0.copy(), np.zeros(n, bool), zero
+        if cols.size:
+            sub = lambda x: None if x is None else x[..., cols]
+            u_c, inf_c, slack_c = _core(np, *[sub(x) for x in (u0, a_t, b_t, live_t, lo_t, hi_t, target, yield_t)], *rest)
+            u[:, cols], infeasible[cols], slack = u_c, inf_c, slack.copy()
+            slack[cols] = slack_c
+        return _result(np, u, infeasible, slack, u_nom)
+    import jax
+
+    k = max(1, min(n, int(np.ceil(capacity * n))))
+    order = xp.argsort(~need, stable=True)  # the problems to solve first
+    count = xp.sum(need)
+    padded = xp.concatenate([order, xp.full((k,), n, order.dtype)])  # index n: nothing to write
+
+    def chunk(i, carry):
+        u, infeasible, slack = carry
+        cols = jax.lax.dynamic_slice_in_dim(padded, i * k, k)
+        src = xp.minimum(cols, n - 1)
+        sub = lambda x: None if x is None else x[..., src]
+        u_c, inf_c, slack_c = _core(xp, *[sub(x) for x in (u0, a_t, b_t, live_t, lo_t, hi_t, target, yield_t)], *rest)
+        put = lambda dst, val: dst.at[..., cols].set(val, mode="drop")
+        return put(u, u_c), put(infeasible, inf_c), put(slack, slack_c)
+
+    carry = (u0, xp.zeros((n,), bool), zero)
+    u, infeasible, slack = jax.lax.fori_loop(0, (count + k - 1) // k, chunk, carry)
+    return _result(xp, u, infeasible, slack, u_nom)
