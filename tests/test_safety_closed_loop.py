@@ -1,0 +1,128 @@
+"""The filter in closed loop, in the cases that break naive filters.
+
+One scenario (4 drones, 3 pedestrians, each drone seeing only its 2 nearest drones), staged by
+editing the world state; the nominal commands are deliberately unsafe, held constant.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from helpers import fixed, place_drone
+from safeswarm.env.landing_env import LandingEnv
+from safeswarm.safety import SafetyConfig
+from safeswarm.scenario.spec import Arena, Sensing
+from safeswarm.world.world import DRONE, OBSTACLE, PEDESTRIAN
+
+FAR = [(-3.5, -3.5, 1.0), (3.5, -3.5, 1.0), (-3.5, 3.5, 1.0), (3.5, 3.5, 1.0)]
+PARKED = np.array([[-3.6, 0.0], [3.6, 0.0], [0.0, 3.6]], np.float32)  # pedestrians out of the way
+
+
+@pytest.fixture(scope="module")
+def env():
+    sc = fixed(n=4, starts=FAR, pads=((-3.0, -2.0), (3.0, -2.0), (-3.0, 2.0), (3.0, 2.0)), pedestrians=3,
+               arena=Arena(size=(8.0, 8.0), ceiling=3.0), sensing=Sensing(k_obstacles=4, k_drones=2),
+               time_limit=20.0)
+    return LandingEnv(sc, 1, SafetyConfig())
+
+
+def stage(env, drones, peds=None, goals=None, speeds=None):
+    s, _ = env.reset(jax.random.key(0))
+    for i, xyz in enumerate(drones):
+        s = place_drone(env.world, s, i, xyz)
+    pos = PARKED if peds is None else np.asarray(peds, np.float32)
+    goal = pos if goals is None else np.asarray(goals, np.float32)
+    speed = np.zeros(3, np.float32) if speeds is None else np.asarray(speeds, np.float32)
+    crowd = s.crowd.replace(pos=jnp.asarray(pos)[None], vel=jnp.zeros((1, 3, 2)), goal=jnp.asarray(goal)[None],
+                            speed=jnp.asarray(speed)[None])
+    return s.replace(crowd=crowd)
+
+
+def fly(env, s, command, steps):
+    """Hold the nominal command (4, 3) for `steps` policy steps; the log of what happened."""
+    action = jnp.asarray(command, jnp.float32)[None]
+    log = []
+    for _ in range(steps):
+        s, _, _, _, info = env.step_once(s, action)
+        log.append(jax.device_get((info.filtered, env.world.drone_pos(s)[0], s.crowd.pos[0])))
+    return s, log
+
+
+def events(s, i):
+    return int(np.asarray(s.events)[0, i])
+
+
+def test_head_on_swap_neither_collides_nor_deadlocks_silently(env):
+    drones = [(-1.0, 0.0, 1.0), (1.0, 0.0, 1.0)] + FAR[2:]
+    s = stage(env, drones)
+    s, log = fly(env, s, [[0.8, 0, 0], [-0.8, 0, 0], [0, 0, 0], [0, 0, 0]], 100)
+    assert events(s, 0) & DRONE == 0 and events(s, 1) & DRONE == 0
+    gaps = [np.linalg.norm(p[0] - p[1]) for _, p, _ in log]
+    assert min(gaps) > 2 * env.scenario.drones.radius
+    assert any(f.changed[0, 0] for f, _, _ in log), "the filter must have acted"
+
+
+def test_four_drones_crossing_at_one_point(env):
+    drones = [(-1.2, 0.0, 1.0), (1.2, 0.0, 1.0), (0.0, -1.2, 1.0), (0.0, 1.2, 1.0)]
+    s = stage(env, drones)
+    s, log = fly(env, s, [[0.8, 0, 0], [-0.8, 0, 0], [0, 0.8, 0], [0, -0.8, 0]], 120)
+    for i in range(4):
+        assert events(s, i) & (DRONE | OBSTACLE) == 0, (i, events(s, i))
+    r = env.scenario.drones.radius
+    for _, p, _ in log:
+        d = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(4) * 9
+        assert d.min() > 2 * r
+
+
+def test_a_neighbour_outside_the_k_nearest_is_avoided_once_it_comes_close(env):
+    # Drone 0 hovers between two close, still neighbours (its 2 nearest); drone 3 flies at it.
+    drones = [(0.0, 0.0, 1.0), (0.3, 0.25, 1.0), (0.3, -0.25, 1.0), (-2.5, 0.0, 1.0)]
+    s = stage(env, drones)
+    s, log = fly(env, s, [[0, 0, 0], [0, 0, 0], [0, 0, 0], [1.0, 0, 0]], 100)
+    for i in range(4):
+        assert events(s, i) & DRONE == 0, (i, events(s, i))
+
+
+def test_pedestrian_walking_across_a_descending_drone(env):
+    drones = [(0.0, 0.0, 1.3)] + FAR[1:]
+    s = stage(env, drones, peds=[[-2.5, 0.0], PARKED[1], PARKED[2]], goals=[[3.0, 0.0], PARKED[1], PARKED[2]],
+              speeds=[1.0, 0.0, 0.0])
+    s, log = fly(env, s, [[0, 0, -0.3], [0, 0, 0], [0, 0, 0], [0, 0, 0]], 150)
+    assert events(s, 0) & PEDESTRIAN == 0
+    walked = log[-1][2][0, 0] - log[0][2][0, 0]
+    assert walked > 2.0, "the pedestrian must actually have walked past"
+
+
+def test_three_pedestrians_converging_on_a_drone(env):
+    ring = 2.5 * np.stack([np.cos(np.arange(3) * 2 * np.pi / 3), np.sin(np.arange(3) * 2 * np.pi / 3)], -1)
+    drones = [(0.0, 0.0, 1.0)] + FAR[1:]
+    s = stage(env, drones, peds=ring, goals=-ring, speeds=[0.9, 0.9, 0.9])
+    s, log = fly(env, s, [[0, 0, 0]] * 4, 150)
+    hit = events(s, 0) & PEDESTRIAN
+    explained = bool(np.asarray(s.log)[0, 0, 5])
+    assert not hit or explained, "a pedestrian collision the filter did not see coming"
+    assert any(f.changed[0, 0] for f, _, _ in log)
+
+
+def test_pedestrian_faster_than_the_drone_raises_the_flag_and_brakes(env):
+    # 2.5 m/s against a 1 m/s speed limit, head on: no command keeps the barrier.
+    drones = [(0.0, 0.0, 1.0)] + FAR[1:]
+    s = stage(env, drones, peds=[[-2.0, 0.0], PARKED[1], PARKED[2]], goals=[[3.5, 0.0], PARKED[1], PARKED[2]],
+              speeds=[2.5, 0.0, 0.0])
+    s, log = fly(env, s, [[-0.5, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]], 60)  # nominal: toward it
+    flagged = [f for f, _, _ in log if f.infeasible[0, 0]]
+    assert flagged, "the filter must say it could not keep the barrier"
+    assert any(f.slack_event[0, 0] for f in flagged)
+    # Braking, not passing through: on every flagged step the command moves away from the
+    # pedestrian (or stops), never toward it as the nominal asked.
+    for f, p, q in log:
+        if f.infeasible[0, 0]:
+            away = p[0, :2] - q[0]
+            assert float(np.dot(f.u[0, 0, :2], away)) >= -1e-6
+    if events(s, 0) & PEDESTRIAN:
+        assert np.asarray(s.log)[0, 0, 5] > 0, "a collision must coincide with a logged slack event"

@@ -1,0 +1,164 @@
+"""The safety filter's QP: exact against a reference solver, numpy and JAX twins, gradients."""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from safeswarm.bench.filter_bench import random_problems
+from safeswarm.safety.barriers import SafetyConfig, solid_rows
+from safeswarm.safety.qp import solve, solve_sparse
+from safeswarm.world.geometry import closest_on_box, closest_on_cylinder
+
+M = 7  # barrier rows, as the default sensing gives (4 solids + 3 drones)
+
+
+class Reference:
+    """CVXPY + Clarabel on one problem at a time, compiled once with parameters."""
+
+    def __init__(self, m: int):
+        self.u, self.a, self.b = cp.Parameter(3), cp.Parameter((m, 3)), cp.Parameter(m)
+        self.lo, self.hi = cp.Parameter(3), cp.Parameter(3)
+        self.x = cp.Variable(3)
+        self.rows = self.a @ self.x >= self.b
+        self.prob = cp.Problem(cp.Minimize(cp.sum_squares(self.x - self.u)),
+                               [self.rows, self.x >= self.lo, self.x <= self.hi])
+
+    def __call__(self, u, a, b, valid, lo, hi):
+        norm = np.linalg.norm(a, axis=1)
+        an = np.where(valid[:, None], a / norm[:, None], 0.0)
+        bn = np.where(valid, b / norm, -1.0)
+        self.u.value, self.a.value, self.b.value = u.astype(float), an, bn
+        self.lo.value, self.hi.value = lo.astype(float), hi.astype(float)
+        self.prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+        return self.prob.status, self.x.value, an, bn, self.rows.dual_value
+
+
+def test_exact_against_reference_on_ten_thousand_feasible_problems():
+    jsolve = jax.jit(lambda *x: solve(jnp, *x))
+    ref = Reference(M)
+    rng = np.random.default_rng(7)
+    checked, worst_err, worst_viol, worst_kkt = 0, 0.0, 0.0, 0.0
+    while checked < 10_000:
+        probs = random_problems(rng, 4096, M)
+        sol = jsolve(*[jnp.asarray(p) for p in probs])
+        u_ours, infeasible = np.asarray(sol.u, np.float64), np.asarray(sol.infeasible)
+        for i in np.flatnonzero(~infeasible):
+            u0, a, b, valid, lo, hi = (p[i] for p in probs)
+            status, x, an, bn, lam = ref(u0, a, b, valid, lo, hi)
+            assert status == "optimal", f"the reference found problem {i} {status}, ours solved it"
+            worst_err = max(worst_err, np.abs(x - u_ours[i]).max())
+            worst_viol = max(worst_viol, float(np.max(bn - an @ u_ours[i])), float(np.max(lo - u_ours[i])),
+                             float(np.max(u_ours[i] - hi)))
+            # KKT at our point with the reference's multipliers: stationarity on the barrier rows
+            # plus whatever the box takes, which must push only where the box is active.
+            rest = (u_ours[i] - u0) - an.T @ lam / 2  # the objective is ‖x − u‖², not half of it
+            at_box = (np.abs(u_ours[i] - lo) < 1e-5) | (np.abs(u_ours[i] - hi) < 1e-5)
+            worst_kkt = max(worst_kkt, float(np.max(np.abs(np.where(at_box, 0.0, rest)))))
+            checked += 1
+            if checked == 10_000:
+                break
+    assert worst_err <= 1e-4, worst_err
+    assert worst_viol <= 1e-6, worst_viol
+    assert worst_kkt <= 1e-4, worst_kkt
+
+
+def test_infeasible_problems_are_flagged_where_the_reference_finds_none():
+    rng = np.random.default_rng(3)
+    probs = random_problems(rng, 300, M)
+    sol = solve(np, *probs)
+    ref = Reference(M)
+    for i in np.flatnonzero(sol.infeasible)[:100]:
+        status, *_ = ref(*(p[i] for p in probs))
+        assert status in ("infeasible", "infeasible_inaccurate"), (i, status)
+    assert sol.slack[sol.infeasible].min() > 0
+    assert sol.slack[~sol.infeasible].max() <= 1e-6
+
+
+def test_numpy_and_jax_twins_agree():
+    probs = random_problems(np.random.default_rng(11), 2000, M)
+    n = solve(np, *probs)
+    j = jax.jit(lambda *x: solve(jnp, *x))(*[jnp.asarray(p) for p in probs])
+    assert (n.infeasible == np.asarray(j.infeasible)).all()
+    ok = ~n.infeasible
+    assert np.abs(n.u[ok] - np.asarray(j.u)[ok]).max() <= 1e-5
+    # The infeasible fallback is iterative (damped Newton, fixed iterations): the twins' float32
+    # arithmetic may part on the last iterations of a few problems.
+    gap = np.abs(n.u[~ok] - np.asarray(j.u)[~ok]).max(axis=-1)
+    assert np.mean(gap <= 1e-3) >= 0.98 and gap.max() <= 0.05, (np.mean(gap <= 1e-3), gap.max())
+
+
+def test_sparse_solve_gives_the_same_answers():
+    probs = list(random_problems(np.random.default_rng(5), 1000, M))
+    probs[2] = probs[2] - 1.0  # most nominal commands now meet every row
+    full = solve(np, *probs)
+    for sparse in (solve_sparse(np, *probs),
+                   jax.jit(lambda *x: solve_sparse(jnp, *x))(*[jnp.asarray(p) for p in probs])):
+        assert np.abs(full.u - np.asarray(sparse.u)).max() <= 1e-5
+        assert (full.infeasible == np.asarray(sparse.infeasible)).all()
+
+
+def test_gradient_matches_finite_differences():
+    # One active row: u = u0 + max(0, b - a·u0) a, so du/du0 = I - a aᵀ.
+    a = jnp.array([[[1.0, 0.0, 0.0]] + [[0.0, 0.0, 0.0]] * (M - 1)])
+    b = jnp.zeros((1, M)).at[0, 0].set(0.2)
+    valid = jnp.zeros((1, M), bool).at[0, 0].set(True)
+    box = jnp.ones((1, 3))
+    f = lambda u0: solve(jnp, u0, a, b, valid, -box, box).u[0]
+    jac = jax.jacobian(f)(jnp.array([[0.0, 0.3, -0.2]]))[:, 0]
+    np.testing.assert_allclose(np.asarray(jac), np.diag([0.0, 1.0, 1.0]), atol=1e-6)
+
+
+def test_no_clipping_after_the_qp_the_box_is_a_constraint():
+    # The nominal is outside the box and the barrier pushes along x: the answer must sit on
+    # both, not be the barrier's answer clipped afterwards (which would break the barrier).
+    a = jnp.zeros((1, M, 3)).at[0, 0].set(jnp.array([1.0, 1.0, 0.0]) / jnp.sqrt(2.0))
+    b = jnp.zeros((1, M)).at[0, 0].set(0.9)
+    valid = jnp.zeros((1, M), bool).at[0, 0].set(True)
+    box = jnp.ones((1, 3)) * 0.8
+    u = solve(jnp, jnp.array([[0.0, 0.0, 0.0]]), a, b, valid, -box, box).u[0]
+    assert float(jnp.dot(a[0, 0], u)) >= 0.9 - 1e-6
+    assert float(jnp.max(jnp.abs(u))) <= 0.8 + 1e-6
+
+
+@settings(max_examples=60, deadline=None)
+@given(cx=st.floats(-1, 1), cy=st.floats(-1, 1), radius=st.floats(0.05, 0.5), top=st.floats(0.3, 2.0),
+       px=st.floats(-2, 2), py=st.floats(-2, 2), pz=st.floats(0.1, 2.5), wx=st.floats(-1, 1), wy=st.floats(-1, 1),
+       ux=st.floats(-1, 1), uy=st.floats(-1, 1), uz=st.floats(-1, 1), box=st.booleans())
+def test_discrete_barrier_holds_after_one_step(cx, cy, radius, top, px, py, pz, wx, wy, ux, uy, uz, box):
+    """Whatever the geometry, after one step of the filtered command (and the solid's own
+    motion) the barrier has decreased by at most the fraction γ: h⁺ ≥ (1 − γ)·h."""
+    cfg, dt, r = SafetyConfig(), 0.04, 0.06
+    p = np.array([px, py, pz], np.float32)
+    centre, w = np.array([cx, cy], np.float32), np.array([wx, wy, 0.0], np.float32)
+
+    def closest(p, centre):
+        if box:
+            return np.asarray(closest_on_box(p, centre, np.float32([radius, radius]), np.float32(top)))
+        return np.asarray(closest_on_cylinder(p, centre, np.float32(radius), np.float32(top)))
+
+    vec = closest(p, centre) - p
+    alpha = cfg.alphas()
+    a, b, ok, h = solid_rows(np, cfg, dt, r, vec[None], w[None], np.array([0]), np.array([True]), alpha)
+    if h[0] <= 0 or not ok[0]:
+        return  # already inside the safety radius: the barrier asks to get out, not to stay out
+    rows_a = np.zeros((1, M, 3), np.float32)
+    rows_a[0, 0] = a[0]
+    rows_b = np.zeros((1, M), np.float32)
+    rows_b[0, 0] = b[0]
+    valid = np.zeros((1, M), bool)
+    valid[0, 0] = True
+    lim = np.ones((1, 3), np.float32)
+    sol = solve(np, np.float32([[ux, uy, uz]]), rows_a, rows_b, valid, -lim, lim)
+    if sol.infeasible[0]:
+        return
+    p1, c1 = p + dt * sol.u[0], centre + dt * w[:2]
+    d1 = closest(p1, c1) - p1
+    h1 = float(np.sum(d1.astype(np.float64) ** 2) - (r + cfg.margin) ** 2)
+    gamma = min(alpha[0] * dt, 1.0)
+    assert h1 >= (1 - gamma) * float(h[0]) - 1e-5
