@@ -31,13 +31,16 @@ def random_problems(rng: np.random.Generator, n: int, m: int, speed: float = 1.0
     return u, a, b, valid, lo, -lo
 
 
-def _time(fn, args, seconds: float) -> float:
-    for _ in range(3):
+def _time(fn, args, seconds: float, thread: bool = False) -> float:
+    """Seconds per call of fn(*args); with `thread`, each call's output is the next one's args."""
+    for _ in range(3):  # compile, and compile again if the first output's types differ
         out = fn(*args)
+        args = out if thread else args
     jax.block_until_ready(out)
     calls, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         out = fn(*args)
+        args = out if thread else args
         jax.block_until_ready(out)
         calls += 1
     return (time.perf_counter() - start) / calls
@@ -67,14 +70,8 @@ def bench_env_filter(sc: Scenario, n_worlds: int, seconds: float, cfg: SafetyCon
 
         step = jax.jit(step)
         state = (s, obs)
-        for _ in range(3):
+        for _ in range(50):  # into the flight, where the filter has work to do
             state = step(*state)
-        jax.block_until_ready(state)
-        calls, start = 0, time.perf_counter()
-        while time.perf_counter() - start < seconds:
-            state = step(*state)
-            jax.block_until_ready(state)
-            calls += 1
-        rates[name] = (time.perf_counter() - start) / calls
+        rates[name] = _time(step, state, seconds, thread=True)
     return {"worlds": n_worlds, "drones": sc.n_drones, "step_ms_off": rates["off"] * 1e3,
             "step_ms_on": rates["on"] * 1e3, "overhead": rates["on"] / rates["off"] - 1.0}

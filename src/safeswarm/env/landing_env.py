@@ -94,7 +94,8 @@ class LandingEnv:
                             slack_event=zero > 0)
         sc = self.scenario
         solids, drones = sense(self.world, s, self.world.geometry(s), sc.sensing.k_obstacles, sc.sensing.k_drones)
-        return filter_velocity(jnp, self.safety, self.limits, self.world.drone_pos(s), action, solids, drones, alpha)
+        return filter_velocity(jnp, self.safety, self.limits, self.world.drone_pos(s), action, solids, drones,
+                               u_ref=self.world.ref_vel(s), alpha=alpha)
 
     def _step(self, s: WorldState, action: Array, alpha: Array | None):
         sc = self.scenario

@@ -87,22 +87,33 @@ def _norm(xp, v):
     return xp.sqrt(xp.where(n2 > 1e-18, n2, 1.0)), n2 > 1e-18
 
 
-def solid_rows(xp, cfg: SafetyConfig, dt: float, drone_radius: float, vec, vel, kind, mask, alpha):
+def _motion(xp, u_ref):
+    """The step's displacement is dt·(κ·u + own), u the new command: a drone whose reference
+    velocity slews from u_ref to u over the step moves by about dt·(u_ref + u)/2 (κ = ½);
+    without a known reference, dt·u (κ = 1)."""
+    return (1.0, 0.0) if u_ref is None else (0.5, 0.5 * u_ref)
+
+
+def solid_rows(xp, cfg: SafetyConfig, dt: float, drone_radius: float, vec, vel, kind, mask, alpha, u_ref=None):
     """Rows for k solids: vec (..., k, 3) closest point − drone, vel (..., k, 3) the solid's
-    velocity, kind (..., k) STATIC or PEDESTRIAN, mask (..., k); alpha (..., 3) per kind."""
+    velocity, kind (..., k) STATIC or PEDESTRIAN, mask (..., k); alpha (..., 3) per kind;
+    u_ref (..., 3) the drone's reference velocity now, if known."""
     radius = drone_radius + cfg.margin
     d2 = xp.sum(vec * vec, axis=-1)
     h = d2 - radius * radius
     gain = xp.where(kind == PEDESTRIAN, alpha[..., PEDESTRIAN:PEDESTRIAN + 1], alpha[..., STATIC:STATIC + 1])
     gamma = xp.minimum(gain * dt, 1.0)
+    kappa, own = _motion(xp, u_ref)
+    own = xp.zeros_like(vec[..., 0, :]) if u_ref is None else own
     n, ok = _norm(xp, vec)
-    # dᵀu ≤ γh/(2dt) + dᵀw, as (−d/|d|)·u ≥ −(γh/(2dt) + dᵀw)/|d|
+    # −2dt·dᵀ(κu + own − w) ≥ −γh  ⇔  dᵀu ≤ (γh/(2dt) − dᵀ(own − w)) / κ, as a·u ≥ b with a = −d/|d|
+    rel = own[..., None, :] - vel
     a = -vec / n[..., None]
-    b = -(gamma * h / (2 * dt) + xp.sum(vec * vel, axis=-1)) / n
+    b = -(gamma * h / (2 * dt) - xp.sum(vec * rel, axis=-1)) / (kappa * n)
     return a, b, mask & ok, h
 
 
-def drone_rows(xp, cfg: SafetyConfig, dt: float, drone_radius: float, vec, vel, flying, mask, alpha):
+def drone_rows(xp, cfg: SafetyConfig, dt: float, drone_radius: float, vec, vel, flying, mask, alpha, u_ref=None):
     """Rows for k drones: vec (..., k, 3) other − own position, vel (..., k, 3) the other's
     velocity, flying (..., k) the other still flies (and filters), mask (..., k)."""
     rho = 2 * drone_radius + cfg.margin
@@ -112,21 +123,34 @@ def drone_rows(xp, cfg: SafetyConfig, dt: float, drone_radius: float, vec, vel, 
     h = xp.sum(dp * g, axis=-1) - 1.0
     gamma = xp.minimum(alpha[..., DRONE:DRONE + 1] * dt, 1.0)
     share = xp.where(flying, 0.5, 1.0)
-    # 2dt·gᵀ(u − w) ≥ −γ·share·h, w = 0 for a flying (cooperating) neighbour
+    kappa, own = _motion(xp, u_ref)
+    own = xp.zeros_like(vec[..., 0, :]) if u_ref is None else own
+    # 2dt·gᵀ(κu + own − w) ≥ −share·γh; a flying neighbour (w = 0 here) keeps its own half
     w = xp.where(flying[..., None], 0.0, vel)
+    rel = own[..., None, :] - w
     n, ok = _norm(xp, g)
     a = g / n[..., None]
-    b = (-share * gamma * h / (2 * dt) + xp.sum(g * w, axis=-1)) / n
+    b = (-share * gamma * h / (2 * dt) - xp.sum(g * rel, axis=-1)) / (kappa * n)
     return a, b, mask & ok, h
 
 
 def bounds(xp, cfg: SafetyConfig, dt: float, pos, alpha, half_size, ceiling: float, drone_half_height: float,
-           max_speed: float):
-    """The speed box tightened by the walls, the floor and the ceiling: lo, hi (..., 3)."""
+           max_speed: float, u_ref=None, max_accel: float | None = None):
+    """The speed box tightened by the walls, the floor and the ceiling, and, given the reference
+    velocity and its slew limit, by what the drone can reach within the step: lo, hi (..., 3)."""
     gamma = xp.minimum(alpha[..., STATIC:STATIC + 1] * dt, 1.0)
     m = cfg.margin
     low = np.array([-half_size[0] + m, -half_size[1] + m, drone_half_height + m], np.float32)
     high = np.array([half_size[0] - m, half_size[1] - m, ceiling - drone_half_height - m], np.float32)
-    lo = xp.clip(-gamma * (pos - low) / dt, -max_speed, max_speed)
-    hi = xp.clip(gamma * (high - pos) / dt, -max_speed, max_speed)
+    kappa, own = _motion(xp, u_ref)
+    # p + dt(κu + own) ≥ low + (1 − γ)(p − low)  ⇔  u ≥ (−γ(p − low)/dt − own)/κ; the same above
+    lo = (-gamma * (pos - low) / dt - own) / kappa
+    hi = (gamma * (high - pos) / dt - own) / kappa
+    lo, hi = xp.maximum(lo, -max_speed), xp.minimum(hi, max_speed)
+    if u_ref is not None and max_accel is not None:
+        reach = max_accel * dt
+        lo, hi = xp.maximum(lo, u_ref - reach), xp.minimum(hi, u_ref + reach)
+    # Outside a wall's margin, or out of reach of it, the box would be empty: the bound that asks
+    # most wins, so the drone still heads back.
+    lo = xp.minimum(lo, max_speed)
     return lo, xp.maximum(hi, lo)

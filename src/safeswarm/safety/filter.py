@@ -25,13 +25,16 @@ class Limits:
     half_size: tuple[float, float]
     ceiling: float
     max_speed: float
+    max_accel: float  # m/s², how fast the drone's reference velocity may slew toward a command
 
     @classmethod
     def of(cls, scenario) -> "Limits":
+        from safeswarm.world.drones import MAX_ACCEL
+
         sc = scenario
         return cls(dt=sc.dt, drone_radius=sc.drones.radius, drone_half_height=sc.drones.height / 2,
                    half_size=(sc.arena.size[0] / 2, sc.arena.size[1] / 2), ceiling=sc.arena.ceiling,
-                   max_speed=sc.max_speed)
+                   max_speed=sc.max_speed, max_accel=MAX_ACCEL)
 
 
 class Sensed(NamedTuple):
@@ -53,29 +56,38 @@ class Filtered(NamedTuple):
 
 
 def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: Sensed, drones: Sensed,
-                    alpha=None, differentiable: bool = False) -> Filtered:
-    """The command closest to `u_nominal` (..., 3) that keeps every barrier; `alpha` (..., 3)
-    overrides the configured class-K gains (BarrierNet). `differentiable` solves every problem
-    of the batch (JAX can then differentiate through it) instead of only those whose nominal
-    command breaks a barrier (the same answers, several times faster)."""
+                    u_ref=None, alpha=None, differentiable: bool = False) -> Filtered:
+    """The command closest to `u_nominal` (..., 3) that keeps every barrier.
+
+    u_ref (..., 3): the drone's reference velocity now (the command it is slewing toward
+    under the acceleration limit); with it the filter plans the step's real motion and knows
+    which velocities the drone can reach, so that "no safe command within reach" is flagged
+    instead of flown into. alpha (..., 3) overrides the configured class-K gains (BarrierNet).
+    `differentiable` solves every problem of the batch (JAX can then differentiate through it)
+    instead of only those whose nominal command breaks a barrier (same answers, faster).
+    """
     if alpha is None:
         alpha = xp.broadcast_to(xp.asarray(cfg.alphas()), u_nominal.shape)
     sa, sb, sm, _ = solid_rows(xp, cfg, lim.dt, lim.drone_radius, solids.vec, solids.vel, solids.tag,
-                               solids.mask, alpha)
+                               solids.mask, alpha, u_ref)
     da, db, dm, _ = drone_rows(xp, cfg, lim.dt, lim.drone_radius, drones.vec, drones.vel, drones.tag,
-                               drones.mask, alpha)
-    lo, hi = bounds(xp, cfg, lim.dt, pos, alpha, lim.half_size, lim.ceiling, lim.drone_half_height, lim.max_speed)
+                               drones.mask, alpha, u_ref)
+    lo, hi = bounds(xp, cfg, lim.dt, pos, alpha, lim.half_size, lim.ceiling, lim.drone_half_height, lim.max_speed,
+                    u_ref, lim.max_accel)
     a = xp.concatenate([sa, da], axis=-2)
     b = xp.concatenate([sb, db], axis=-1)
     valid = xp.concatenate([sm, dm], axis=-1)
-    # The nominal command is first brought into the speed limit the world applies anyway;
-    # everything after that is the QP's, and nothing clips its answer.
+    # The nominal command is first brought within the speed limit and the step's reach, as the
+    # world's slew would do anyway; everything after that is the QP's, and nothing clips its answer.
     u_nom = xp.clip(u_nominal, -lim.max_speed, lim.max_speed)
+    if u_ref is not None:
+        u_nom = xp.clip(u_nom, u_ref - lim.max_accel * lim.dt, u_ref + lim.max_accel * lim.dt)
     # Out of options, a drone gives up a pedestrian's barrier before an obstacle's or a drone's:
     # those it can always keep by stopping, a pedestrian may be faster than it.
     yielding = xp.concatenate([solids.tag == PEDESTRIAN, xp.zeros_like(dm)], axis=-1)
-    sol = (solve if differentiable else solve_sparse)(xp, u_nom, a, b, valid, lo, hi, yielding=yielding,
-                                                      slack_weight=cfg.slack_weight)
+    brake = None if u_ref is None else xp.clip(xp.zeros_like(u_ref), lo, hi)
+    sol = (solve if differentiable else solve_sparse)(xp, u_nom, a, b, valid, lo, hi, brake=brake,
+                                                      yielding=yielding, slack_weight=cfg.slack_weight)
     correction = xp.sqrt(xp.sum((sol.u - u_nom) ** 2, axis=-1))
     return Filtered(u=sol.u, changed=correction > cfg.change_threshold, correction=correction,
                     infeasible=sol.infeasible, slack=sol.slack, slack_event=sol.slack > cfg.slack_event)

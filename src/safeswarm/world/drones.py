@@ -28,7 +28,8 @@ from jax import Array
 from safeswarm.runtime import cache_dir
 
 LEASH = 0.05  # m: largest gap between the reference position and the drone
-MAX_ACCEL = 3.0  # m/s^2: slew limit of the reference velocity (about 17 degrees of tilt)
+MAX_ACCEL = 2.0  # m/s^2: slew limit of the reference velocity (about 12 degrees of tilt); at 3 m/s^2
+# the light cf2x_L250/P250 models (thrust-to-weight 1.5, slow rotors) lost attitude in crowds
 
 
 @contextlib.contextmanager

@@ -127,6 +127,10 @@ class World:
     def drone_vel(self, s: WorldState) -> Array:
         return self._join([d.states.vel for d in s.sims])
 
+    def ref_vel(self, s: WorldState) -> Array:
+        """The velocity each drone's setpoint is slewing toward the last command with."""
+        return self._join([r[..., 3:] for r in s.refs])
+
     def drone_quat(self, s: WorldState) -> Array:
         return self._join([d.states.quat for d in s.sims])
 
