@@ -117,6 +117,29 @@ def cmd_bench_filter(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from safeswarm.scenario import load
+    from safeswarm.train.config import TrainConfig
+    from safeswarm.train.run import train
+    from safeswarm.world.layout import check_feasible
+
+    sc = load(args.scenario)
+    check_feasible(sc)
+    cfg = TrainConfig(algo=args.algo, seed=args.seed)
+    overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr") if getattr(args, k) is not None}
+    cfg = replace(cfg, **overrides).validate()
+    out = Path(args.out or f"runs/{sc.name}-{cfg.algo}-{args.safety}-s{cfg.seed}")
+    history = train(sc, cfg, _safety(args.safety), out, progress=not args.quiet)
+    if history:
+        last = history[-1]
+        print(f"{out}: update {last['update']}, success {last['success_rate']:.1%}, "
+              f"collisions {last['collision_rate']:.1%}, reward {last['reward']:.4f}")
+    print(f"policy: {out / 'policy.npz'} (evaluate with --policy {out})")
+    return 0
+
+
 def cmd_scenario(args: argparse.Namespace) -> int:
     import yaml
 
@@ -161,6 +184,21 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", help="also write the results to this JSON file")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(func=cmd_eval)
+
+    tr = sub.add_parser("train", help="train a landing policy (MAPPO or IPPO) through the safety filter",
+                        description="Train in a run folder: config.json, metrics.jsonl, atomic checkpoints "
+                                    "(plain arrays + JSON), policy.npz. Run the same command again to resume.")
+    tr.add_argument("--scenario", default="static", help="built-in name or YAML file (default: static)")
+    tr.add_argument("--algo", choices=["mappo", "ippo"], default="mappo", help="(default: mappo)")
+    tr.add_argument("--safety", choices=["cbf", "none"], default="cbf", help="(default: cbf)")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--out", help="run folder (default: runs/SCENARIO-ALGO-SAFETY-sSEED)")
+    tr.add_argument("--worlds", type=_positive_int, help="environments at once (default: 1024)")
+    tr.add_argument("--rollout", type=_positive_int, help="steps per world per update (default: 32)")
+    tr.add_argument("--updates", type=_positive_int, help="updates (default: 200)")
+    tr.add_argument("--lr", type=float, help="learning rate (default: 3e-4)")
+    tr.add_argument("--quiet", action="store_true", help="no progress bar")
+    tr.set_defaults(func=cmd_train)
 
     bench = sub.add_parser("bench", help="benchmarks", description="Throughput benchmarks.")
     bsub = bench.add_subparsers(dest="bench", required=True)

@@ -41,6 +41,9 @@ class StepInfo:
     truncated: Array  # (B,)
     final: EpisodeMetrics  # metrics of the episode that ended in each world (valid where done)
     filtered: Filtered  # (B, N) what the safety filter did to the policy's command this step
+    agent_done: Array  # (B, N) the drone landed or crashed in this step (its episode ended)
+    final_obs: Observation  # the observation of the state each world ended in (valid where done),
+    # for bootstrapping a value at truncation: `obs` already belongs to the next episode
 
 
 class LandingEnv:
@@ -123,23 +126,28 @@ class LandingEnv:
         action (B, N, 3): velocity commands (m/s); alpha (B, N, 3): class-K gains per constraint
         kind for the safety filter (BarrierNet), or None for the configured ones.
         """
+        flying_before = s.status == FLYING
         s, g, terms, terminated, truncated, filtered = self._step(s, action, alpha)
         done = terminated | truncated
         final = episode_metrics(s, self.scenario.policy_hz, self.scenario.pads.radius)
         active = s.status == FLYING
+        final_obs = self.observe(s, g, active)
         s_next = self.world.reset_where(s, done)
         g = select_worlds(done, self.world.geometry(s_next), g)
         active = jnp.where(done[:, None], s_next.status == FLYING, active)
         obs = self.observe(s_next, g, active)
-        info = StepInfo(terms=terms, terminated=terminated, truncated=truncated, final=final, filtered=filtered)
+        info = StepInfo(terms=terms, terminated=terminated, truncated=truncated, final=final, filtered=filtered,
+                        agent_done=flying_before & ~final_obs.active, final_obs=final_obs)
         return s_next, obs, terms.total(), done, info
 
     @partial(jax.jit, static_argnums=0)
     def step_once(self, s: WorldState, action: Array, alpha: Array | None = None
                   ) -> tuple[WorldState, Observation, Array, Array, StepInfo]:
         """One policy step without reset: a finished world stays as it ended (for evaluation)."""
+        flying_before = s.status == FLYING
         s, g, terms, terminated, truncated, filtered = self._step(s, action, alpha)
         final = episode_metrics(s, self.scenario.policy_hz, self.scenario.pads.radius)
         obs = self.observe(s, g, s.status == FLYING)
-        info = StepInfo(terms=terms, terminated=terminated, truncated=truncated, final=final, filtered=filtered)
+        info = StepInfo(terms=terms, terminated=terminated, truncated=truncated, final=final, filtered=filtered,
+                        agent_done=flying_before & ~obs.active, final_obs=obs)
         return s, obs, terms.total(), terminated | truncated, info

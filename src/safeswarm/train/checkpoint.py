@@ -1,0 +1,96 @@
+"""Checkpoints as plain arrays + JSON: `NAME.npz` holds every leaf of the learner state under
+its pytree path, `NAME.json` the config, scenario, step count and a fingerprint of the arrays'
+names and shapes. Written atomically (temporary file, then rename), never pickled; loading
+checks that the file matches the structure the caller expects and says which part does not.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import zipfile
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from safeswarm.errors import SafeSwarmError
+
+FORMAT = "safeswarm-checkpoint-1"
+
+
+def _flatten(tree) -> dict[str, np.ndarray]:
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    out = {}
+    for path, leaf in leaves:
+        arr = np.asarray(jax.random.key_data(leaf) if jax.dtypes.issubdtype(getattr(leaf, "dtype", np.float32), jax.dtypes.prng_key) else leaf)
+        out[jax.tree_util.keystr(path)] = arr
+    return out
+
+
+def fingerprint(arrays: dict[str, np.ndarray]) -> str:
+    text = ";".join(f"{k}:{v.dtype}:{v.shape}" for k, v in sorted(arrays.items()))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _atomic(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def save(folder: Path, name: str, tree, meta: dict) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    arrays = _flatten(tree)
+    _atomic(folder / f"{name}.npz", lambda f: np.savez(f, **arrays))
+    info = {"format": FORMAT, "fingerprint": fingerprint(arrays), **meta}
+    # The JSON goes last: a checkpoint counts only once both files are complete.
+    _atomic(folder / f"{name}.json", lambda f: f.write((json.dumps(info, indent=2) + "\n").encode()))
+
+
+def read_meta(folder: Path, name: str) -> dict:
+    path = folder / f"{name}.json"
+    try:
+        meta = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise SafeSwarmError(f"{path}: no such checkpoint") from None
+    except (OSError, ValueError) as e:
+        raise SafeSwarmError(f"{path}: not a readable checkpoint description ({e})") from None
+    if meta.get("format") != FORMAT:
+        raise SafeSwarmError(f"{path}: not a SafeSwarm checkpoint (format {meta.get('format')!r})")
+    return meta
+
+
+def load(folder: Path, name: str, like):
+    """The tree saved as `name`, with the structure (and dtypes) of `like`."""
+    meta = read_meta(folder, name)
+    path = folder / f"{name}.npz"
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except FileNotFoundError:
+        raise SafeSwarmError(f"{path}: missing (its .json is there)") from None
+    except (OSError, ValueError, zipfile.BadZipFile) as e:
+        raise SafeSwarmError(f"{path}: corrupt checkpoint ({e})") from None
+    if fingerprint(arrays) != meta["fingerprint"]:
+        raise SafeSwarmError(f"{path}: arrays do not match their description (corrupt or mixed files)")
+    expected = _flatten(like)
+    for k, v in expected.items():
+        if k not in arrays:
+            raise SafeSwarmError(f"{path}: has no {k}: made for another configuration or scenario")
+        if arrays[k].shape != v.shape:
+            raise SafeSwarmError(f"{path}: {k} has shape {arrays[k].shape}, this run needs {v.shape} "
+                                 "(another scenario or network size?)")
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(like)
+    out = []
+    for path_, leaf in leaves:
+        arr = arrays[jax.tree_util.keystr(path_)]
+        if jax.dtypes.issubdtype(getattr(leaf, "dtype", np.float32), jax.dtypes.prng_key):
+            out.append(jax.random.wrap_key_data(arr))
+        else:
+            out.append(jax.numpy.asarray(arr, dtype=leaf.dtype))
+    return jax.tree_util.tree_unflatten(treedef, out), meta

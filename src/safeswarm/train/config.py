@@ -1,0 +1,72 @@
+"""Typed training configuration (what `safeswarm train` resolves and stores in the run folder)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+from safeswarm.errors import SafeSwarmError
+
+ALGOS = ("mappo", "ippo")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    algo: str = "mappo"
+    """mappo: centralised critic on the global state; ippo: each drone's critic on its own observation."""
+    worlds: int = 1024
+    """Environments stepped at once."""
+    rollout: int = 32
+    """Policy steps per world between updates."""
+    updates: int = 200
+    """Rollout + update iterations."""
+    epochs: int = 4
+    minibatches: int = 4
+    lr: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    entropy: float = 0.0
+    value_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    hidden: tuple[int, ...] = (128, 128)
+    init_log_std: float = -0.5
+    correction_penalty: float = 1.0
+    """Weight of −‖u_safe − u_nominal‖² in the reward: the policy learns not to lean on the filter."""
+    barriernet: bool = False
+    """The actor also emits the safety filter's class-K gains (BarrierNet)."""
+    checkpoint_every: int = 10
+    """Updates between checkpoints."""
+    seed: int = 0
+
+    def validate(self) -> "TrainConfig":
+        if self.algo not in ALGOS:
+            raise SafeSwarmError(f"algo: unknown {self.algo!r}; known: {', '.join(ALGOS)}")
+        for f in ("worlds", "rollout", "updates", "epochs", "minibatches", "checkpoint_every"):
+            if getattr(self, f) < 1:
+                raise SafeSwarmError(f"{f}: must be >= 1 (got {getattr(self, f)})")
+        if (self.worlds * self.rollout) % self.minibatches:
+            raise SafeSwarmError(f"minibatches: must divide worlds x rollout ({self.worlds * self.rollout})")
+        for f in ("lr", "clip", "max_grad_norm"):
+            if not getattr(self, f) > 0:
+                raise SafeSwarmError(f"{f}: must be > 0 (got {getattr(self, f)})")
+        if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1):
+            raise SafeSwarmError("gamma must be in (0, 1] and gae_lambda in [0, 1]")
+        if not self.hidden or min(self.hidden) < 1:
+            raise SafeSwarmError(f"hidden: layer sizes must be >= 1 (got {list(self.hidden)})")
+        return self
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        known = {f.name for f in fields(cls)}
+        for k in d:
+            if k not in known:
+                raise SafeSwarmError(f"train config: unknown field {k!r}")
+        d = dict(d)
+        if "hidden" in d:
+            d["hidden"] = tuple(d["hidden"])
+        return cls(**d).validate()

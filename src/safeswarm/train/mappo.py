@@ -1,0 +1,177 @@
+"""MAPPO / IPPO compiled end to end: one jitted program runs a rollout over the batched
+environment (with the safety filter inside it) and the PPO update on it.
+
+Every drone is an agent with the shared actor on its local observation. MAPPO's critic sees the
+world's global state and which agent it is valuing; IPPO's sees the agent's own observation.
+Log-probabilities are those of the nominal action (what the policy chose); the filter sits in
+the environment and its correction is penalised in the reward.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+from jax import Array
+
+from safeswarm.env.landing_env import LandingEnv, Observation
+from safeswarm.safety.barriers import alpha_from_logits
+from safeswarm.train.config import TrainConfig
+from safeswarm.train.gae import gae
+from safeswarm.train.networks import Actor, Critic, entropy, gaussian_log_prob
+from safeswarm.train.normalize import RunningStats
+
+N_GAINS = 3  # class-K gains per constraint kind, when the actor emits them
+
+
+@struct.dataclass
+class Params:
+    actor: dict
+    critic: dict
+
+
+@struct.dataclass
+class Learner:
+    params: Params
+    opt_state: optax.OptState
+    obs_stats: RunningStats
+    critic_stats: RunningStats
+
+
+@struct.dataclass
+class RunnerState:
+    learner: Learner
+    env_state: object
+    obs: Observation
+    key: Array
+    update: Array  # () updates done
+
+
+class MAPPO:
+    def __init__(self, env: LandingEnv, cfg: TrainConfig):
+        self.env, self.cfg = env, cfg.validate()
+        self.n = env.n_agents
+        self.actor = Actor(cfg.hidden, extra=N_GAINS if cfg.barriernet else 0, init_log_std=cfg.init_log_std)
+        self.critic = Critic(cfg.hidden)
+        self.critic_size = (env.state_size + self.n) if cfg.algo == "mappo" else env.obs_size
+        self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr, eps=1e-5))
+        self.scale = env.scenario.max_speed
+
+    # -- pieces -------------------------------------------------------------------------------
+    def critic_input(self, obs: Observation) -> Array:
+        if self.cfg.algo == "ippo":
+            return obs.local
+        b = obs.state.shape[0]
+        ids = jnp.broadcast_to(jnp.eye(self.n), (b, self.n, self.n))
+        return jnp.concatenate([jnp.broadcast_to(obs.state[:, None], (b, self.n, obs.state.shape[-1])), ids], -1)
+
+    def act(self, params: Params, stats: RunningStats, local: Array, key: Array | None):
+        """(z, action, gains) for local observations; key None: the mean action (deterministic)."""
+        mean, log_std, logits = self.actor.apply(params.actor, stats(local))
+        z = mean if key is None else mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+        gains = alpha_from_logits(jnp, self.env.safety, logits) if self.cfg.barriernet else None
+        return z, self.scale * jnp.tanh(z), gains, mean, log_std
+
+    def value(self, params: Params, stats: RunningStats, obs: Observation) -> Array:
+        return self.critic.apply(params.critic, stats(self.critic_input(obs)))
+
+    # -- init ---------------------------------------------------------------------------------
+    def init(self, key: Array) -> RunnerState:
+        k_env, k_a, k_c, key = jax.random.split(key, 4)
+        env_state, obs = self.env.reset(k_env)
+        params = Params(actor=self.actor.init(k_a, jnp.zeros((1, self.env.obs_size))),
+                        critic=self.critic.init(k_c, jnp.zeros((1, self.critic_size))))
+        learner = Learner(params=params, opt_state=self.tx.init(params),
+                          obs_stats=RunningStats.create(self.env.obs_size),
+                          critic_stats=RunningStats.create(self.critic_size))
+        return RunnerState(learner=learner, env_state=env_state, obs=obs, key=key, update=jnp.array(0))
+
+    # -- one iteration ------------------------------------------------------------------------
+    @partial(jax.jit, static_argnums=0)
+    def iterate(self, rs: RunnerState) -> tuple[RunnerState, dict]:
+        cfg, env = self.cfg, self.env
+        lr = rs.learner
+
+        def step(carry, key):
+            s, obs = carry
+            z, action, gains, mean, log_std = self.act(lr.params, lr.obs_stats, obs.local, key)
+            v = self.value(lr.params, lr.critic_stats, obs)
+            s, nxt, reward, done, info = env.step(s, action, gains)
+            reward = reward - cfg.correction_penalty * info.filtered.correction ** 2
+            v_final = self.value(lr.params, lr.critic_stats, info.final_obs)
+            out = dict(local=obs.local, critic_in=self.critic_input(obs), active=obs.active, z=z,
+                       logp=gaussian_log_prob(z, mean, log_std), value=v, reward=reward,
+                       terminal=info.agent_done, done=done, truncated=info.truncated, final_value=v_final,
+                       success=info.final.success, collided=jnp.any(info.final.collisions, -1),
+                       intervened=info.filtered.changed & obs.active)
+            return (s, nxt), out
+
+        key, k_roll, k_upd = jax.random.split(rs.key, 3)
+        (env_state, obs), traj = jax.lax.scan(step, (rs.env_state, rs.obs), jax.random.split(k_roll, cfg.rollout))
+        last_value = self.value(lr.params, lr.critic_stats, obs)
+        done = traj["done"][..., None]
+        adv, ret = gae(traj["reward"], traj["value"], last_value, traj["terminal"], traj["truncated"][..., None] & ~traj["terminal"],
+                       done, traj["final_value"], cfg.gamma, cfg.gae_lambda)
+        mask = traj["active"]
+
+        # Normalisers move with the data, once per rollout, before the update that uses them.
+        obs_stats = lr.obs_stats.update(traj["local"], mask)
+        critic_stats = lr.critic_stats.update(traj["critic_in"], mask)
+
+        flat = lambda x: x.reshape((-1,) + x.shape[3:]) if x.ndim >= 3 else x.reshape(-1)
+        batch = {k: flat(traj[k]) for k in ("local", "critic_in", "z", "logp", "value")}
+        batch.update(adv=adv.reshape(-1), ret=ret.reshape(-1), mask=mask.reshape(-1).astype(jnp.float32))
+        m = batch["mask"]
+        a_mean = jnp.sum(batch["adv"] * m) / jnp.maximum(m.sum(), 1)
+        a_std = jnp.sqrt(jnp.sum(((batch["adv"] - a_mean) ** 2) * m) / jnp.maximum(m.sum(), 1))
+        batch["adv"] = (batch["adv"] - a_mean) / (a_std + 1e-8)
+
+        def loss_fn(params, mb):
+            mean, log_std, _ = self.actor.apply(params.actor, obs_stats(mb["local"]))
+            logp = gaussian_log_prob(mb["z"], mean, log_std)
+            ratio = jnp.exp(logp - mb["logp"])
+            surr = jnp.minimum(ratio * mb["adv"], jnp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip) * mb["adv"])
+            v = self.critic.apply(params.critic, critic_stats(mb["critic_in"]))
+            w = mb["mask"]
+            n = jnp.maximum(w.sum(), 1.0)
+            pg = -jnp.sum(surr * w) / n
+            vf = jnp.sum(((v - mb["ret"]) ** 2) * w) / n
+            ent = jnp.sum(entropy(log_std) * w) / n
+            return pg + cfg.value_coef * vf - cfg.entropy * ent, (pg, vf, ent)
+
+        size = batch["mask"].shape[0]
+        mb_size = size // cfg.minibatches
+
+        def epoch(carry, key):
+            params, opt_state = carry
+            perm = jax.random.permutation(key, size)[: mb_size * cfg.minibatches].reshape(cfg.minibatches, mb_size)
+
+            def minibatch(carry, idx):
+                params, opt_state = carry
+                mb = jax.tree.map(lambda x: x[idx], batch)
+                (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb)
+                updates, opt_state = self.tx.update(grads, opt_state, params)
+                return (optax.apply_updates(params, updates), opt_state), aux
+
+            return jax.lax.scan(minibatch, (params, opt_state), perm)
+
+        (params, opt_state), aux = jax.lax.scan(epoch, (lr.params, lr.opt_state), jax.random.split(k_upd, cfg.epochs))
+        pg, vf, ent = (x.mean() for x in aux)
+
+        ended = traj["done"]
+        n_ended = jnp.maximum(ended.sum(), 1)
+        ep_success = jnp.all(traj["success"], -1)
+        ep_collided = jnp.any(traj["collided"], -1)
+        metrics = {
+            "reward": jnp.sum(traj["reward"] * mask) / jnp.maximum(mask.sum(), 1),
+            "value_loss": vf, "policy_loss": pg, "entropy": ent,
+            "episodes": ended.sum(),
+            "success_rate": jnp.sum(ep_success * ended) / n_ended,
+            "collision_rate": jnp.sum(ep_collided * ended) / n_ended,
+            "intervention_rate": jnp.sum(traj["intervened"]) / jnp.maximum(mask.sum(), 1),
+        }
+        learner = Learner(params=params, opt_state=opt_state, obs_stats=obs_stats, critic_stats=critic_stats)
+        return RunnerState(learner=learner, env_state=env_state, obs=obs, key=key, update=rs.update + 1), metrics

@@ -1,0 +1,70 @@
+"""The shared actor (each drone's local observation → bounded velocity) and the critics.
+
+The actor's velocity is a tanh-squashed Gaussian scaled to the speed limit: a = v_max·tanh(z),
+z ~ N(μ(o), σ). Rollouts keep z, so the PPO ratio needs only the Gaussian (the tanh Jacobian is
+the same under old and new parameters); `log_prob` gives the bounded action's own density.
+With BarrierNet the actor also outputs logits for the safety filter's class-K gains.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+LOG_2PI = float(np.log(2 * np.pi))
+
+
+class MLP(nn.Module):
+    hidden: Sequence[int]
+    out: int
+    out_scale: float = 0.01
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        for h in self.hidden:
+            x = nn.tanh(nn.Dense(h, kernel_init=nn.initializers.orthogonal(np.sqrt(2)))(x))
+        return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale))(x)
+
+
+class Actor(nn.Module):
+    hidden: Sequence[int]
+    extra: int = 0  # BarrierNet gain logits
+    init_log_std: float = -0.5
+
+    @nn.compact
+    def __call__(self, obs: Array) -> tuple[Array, Array, Array]:
+        out = MLP(self.hidden, 3 + self.extra)(obs)
+        log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (3,))
+        return out[..., :3], jnp.broadcast_to(log_std, out[..., :3].shape), out[..., 3:]
+
+
+class Critic(nn.Module):
+    hidden: Sequence[int]
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        return MLP(self.hidden, 1, out_scale=1.0)(x)[..., 0]
+
+
+def gaussian_log_prob(z: Array, mean: Array, log_std: Array) -> Array:
+    return jnp.sum(-0.5 * ((z - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * LOG_2PI, axis=-1)
+
+
+def log_det_squash(z: Array, scale: float) -> Array:
+    """log |da/dz| of a = scale·tanh(z), summed over components; stable for large |z|."""
+    return jnp.sum(np.log(scale) + 2.0 * (np.log(2.0) - z - jax.nn.softplus(-2.0 * z)), axis=-1)
+
+
+def log_prob(z: Array, mean: Array, log_std: Array, scale: float) -> Array:
+    """Density of the bounded action a = scale·tanh(z) at that a."""
+    return gaussian_log_prob(z, mean, log_std) - log_det_squash(z, scale)
+
+
+def entropy(log_std: Array) -> Array:
+    """Entropy of the Gaussian before squashing (the usual surrogate for a squashed policy)."""
+    return jnp.sum(log_std + 0.5 * (LOG_2PI + 1.0), axis=-1)

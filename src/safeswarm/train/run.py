@@ -1,0 +1,104 @@
+"""A training run in a folder: resolved config, metrics log, atomic checkpoints, resume, policy.
+
+    OUT/config.json        the resolved training config, scenario and safety settings
+    OUT/metrics.jsonl      one line per update
+    OUT/checkpoint.npz|json  the whole runner state (learner, environments, PRNG key)
+    OUT/policy.npz|json    the actor and its observation normaliser, for `--policy OUT`
+
+The same command on a folder with a checkpoint resumes from it; since the checkpoint holds the
+environments and the key too, the resumed run continues exactly as the uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+from tqdm import tqdm
+
+from safeswarm.env.landing_env import LandingEnv
+from safeswarm.errors import SafeSwarmError
+from safeswarm.safety.barriers import SafetyConfig
+from safeswarm.scenario import to_dict
+from safeswarm.scenario.spec import Scenario
+from safeswarm.train import checkpoint
+from safeswarm.train.config import TrainConfig
+from safeswarm.train.mappo import MAPPO
+
+
+def _describe(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None) -> dict:
+    from dataclasses import asdict
+
+    return {"train": cfg.to_dict(), "scenario": to_dict(sc), "safety": None if safety is None else asdict(safety)}
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def save_policy(out: Path, algo: MAPPO, learner, sc: Scenario, cfg: TrainConfig) -> None:
+    tree = {"actor": learner.params.actor, "obs_stats": learner.obs_stats}
+    meta = {"kind": "policy", "scenario": sc.name, "obs_size": algo.env.obs_size,
+            "k_obstacles": sc.sensing.k_obstacles, "k_drones": sc.sensing.k_drones,
+            "max_speed": sc.max_speed, "hidden": list(cfg.hidden), "barriernet": cfg.barriernet,
+            "algo": cfg.algo}
+    checkpoint.save(out, "policy", tree, meta)
+
+
+def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path, progress: bool = True,
+          stop_after: int | None = None) -> list[dict]:
+    """Run (or resume) `cfg.updates` updates in `out`; returns the metrics of every update done.
+
+    `stop_after`: end this call after that many updates (the run stays resumable), for tests.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    described = _describe(sc, cfg, safety)
+    config_path = out / "config.json"
+    if config_path.exists():
+        try:
+            previous = json.loads(config_path.read_text())
+        except ValueError as e:
+            raise SafeSwarmError(f"{config_path}: not readable ({e})") from None
+        if previous != json.loads(json.dumps(described)):
+            raise SafeSwarmError(f"{out}: holds a run with another configuration; use a new --out")
+    else:
+        _write_text(config_path, json.dumps(described, indent=2) + "\n")
+
+    env = LandingEnv(sc, cfg.worlds, safety)
+    algo = MAPPO(env, cfg)
+    rs = algo.init(jax.random.key(cfg.seed))
+    log_path = out / "metrics.jsonl"
+    history: list[dict] = []
+    if (out / "checkpoint.json").exists():
+        rs, meta = checkpoint.load(out, "checkpoint", rs)
+        done = int(meta["update"])
+        if log_path.exists():  # lines written after the checkpoint are redone
+            history = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()][:done]
+        _write_text(log_path, "".join(json.dumps(h) + "\n" for h in history))
+    start = int(rs.update)
+    end = cfg.updates if stop_after is None else min(cfg.updates, start + stop_after)
+    steps_per_update = cfg.worlds * cfg.rollout * env.n_agents
+    bar = tqdm(total=cfg.updates, initial=start, unit="upd", disable=not progress, desc=f"train {sc.name}")
+    t0 = time.perf_counter()
+    with open(log_path, "a") as log:
+        for u in range(start, end):
+            rs, metrics = algo.iterate(rs)
+            m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+            m.update(update=u + 1, agent_steps=(u + 1) * steps_per_update, wall_s=time.perf_counter() - t0)
+            history.append(m)
+            log.write(json.dumps(m) + "\n")
+            log.flush()
+            bar.set_postfix(success=f"{m['success_rate']:.0%}", collide=f"{m['collision_rate']:.0%}",
+                            reward=f"{m['reward']:.3f}")
+            bar.update(1)
+            if (u + 1) % cfg.checkpoint_every == 0 or u + 1 == end:
+                checkpoint.save(out, "checkpoint", rs, {"update": u + 1, "scenario": sc.name})
+                save_policy(out, algo, rs.learner, sc, cfg)
+    bar.close()
+    return history

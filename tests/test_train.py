@@ -1,0 +1,91 @@
+"""Learning machinery: GAE, the bounded action's density, checkpoints, resume."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import distrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from safeswarm.errors import SafeSwarmError
+from safeswarm.scenario import load
+from safeswarm.train import checkpoint
+from safeswarm.train.config import TrainConfig
+from safeswarm.train.gae import gae
+from safeswarm.train.networks import log_prob
+from safeswarm.train.run import train
+
+
+def test_gae_by_hand_with_a_landing_and_a_truncation():
+    # One agent, 4 steps: it lands at step 1 (terminal); a new episode starts at step 2 and is
+    # cut off by the time limit at step 3 (bootstrap from the value of the state it ended in).
+    g, lam = 0.9, 0.5
+    r = jnp.array([1.0, 2.0, 3.0, 4.0])
+    v = jnp.array([0.5, 1.0, 1.5, 2.0])
+    terminal = jnp.array([False, True, False, False])
+    done = jnp.array([False, True, False, True])
+    truncated = jnp.array([False, False, False, True])
+    final_v = jnp.array([0.0, 0.0, 0.0, 10.0])
+    adv, ret = gae(r, v, jnp.array(7.0), terminal, truncated, done, final_v, g, lam)
+    d3 = 4.0 + g * 10.0 - 2.0  # truncation: bootstrapped from the final state, not from 7.0
+    d2 = 3.0 + g * 2.0 - 1.5
+    d1 = 2.0 + 0.0 - 1.0  # landed: nothing follows
+    d0 = 1.0 + g * 1.0 - 0.5
+    want = [d0 + g * lam * d1, d1, d2 + g * lam * d3, d3]
+    np.testing.assert_allclose(np.asarray(adv), want, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(ret), np.asarray(adv) + np.asarray(v), rtol=1e-6)
+
+
+def test_bounded_action_density_matches_distrax_and_integrates_to_one():
+    mean, log_std, scale = jnp.array([0.3, -1.0, 2.0]), jnp.array([-0.5, 0.0, 0.4]), 1.5
+    z = jnp.array([[0.1, -2.0, 3.0], [8.0, -9.0, 0.0]])
+    ours = log_prob(z, mean, log_std, scale)
+    squash = distrax.Block(distrax.Chain([distrax.ScalarAffine(0.0, scale), distrax.Tanh()]), 1)
+    dist = distrax.Transformed(distrax.MultivariateNormalDiag(mean, jnp.exp(log_std)), squash)
+    ref = dist.log_prob(scale * jnp.tanh(z[0]))
+    np.testing.assert_allclose(np.asarray(ours[0]), np.asarray(ref), rtol=1e-4)
+    assert np.isfinite(np.asarray(ours[1]))  # far in the tails, where 1 - tanh² underflows
+    # A 1-D density over the bounded interval integrates to one.
+    a = jnp.linspace(-scale + 1e-6, scale - 1e-6, 200_001)
+    zz = jnp.arctanh(a / scale)[:, None]
+    dens = jnp.exp(log_prob(zz, mean[:1], log_std[:1], scale))
+    assert abs(float(jnp.trapezoid(dens, a)) - 1.0) < 1e-3
+
+
+def test_checkpoint_round_trip_and_bad_files(tmp_path):
+    tree = {"w": jnp.arange(6.0).reshape(2, 3), "n": {"k": jax.random.key(3), "c": jnp.array(4, jnp.int32)}}
+    checkpoint.save(tmp_path, "ck", tree, {"update": 7})
+    back, meta = checkpoint.load(tmp_path, "ck", tree)
+    assert meta["update"] == 7
+    np.testing.assert_array_equal(np.asarray(back["w"]), np.asarray(tree["w"]))
+    assert (jax.random.key_data(back["n"]["k"]) == jax.random.key_data(tree["n"]["k"])).all()
+    assert not list(tmp_path.glob("*.tmp"))
+    with pytest.raises(SafeSwarmError, match="shape"):
+        checkpoint.load(tmp_path, "ck", {**tree, "w": jnp.zeros((3, 3))})
+    (tmp_path / "ck.npz").write_bytes(b"not a zip at all")
+    with pytest.raises(SafeSwarmError, match="corrupt"):
+        checkpoint.load(tmp_path, "ck", tree)
+    with pytest.raises(SafeSwarmError, match="no such checkpoint"):
+        checkpoint.load(tmp_path, "missing", tree)
+
+
+TINY = TrainConfig(worlds=8, rollout=8, updates=4, epochs=1, minibatches=2, hidden=(16,), checkpoint_every=2)
+
+
+def test_resume_continues_exactly_as_the_uninterrupted_run(tmp_path):
+    sc = load("single")
+    straight = train(sc, TINY, None, tmp_path / "a", progress=False)
+    first = train(sc, TINY, None, tmp_path / "b", progress=False, stop_after=2)  # "killed" after 2
+    resumed = train(sc, TINY, None, tmp_path / "b", progress=False)
+    assert len(first) == 2 and len(resumed) == 4
+    keys = ("reward", "value_loss", "policy_loss", "success_rate")
+    for a, b in zip(straight, resumed):
+        assert [a[k] for k in keys] == [b[k] for k in keys]
+    log = [json.loads(l) for l in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
+    assert [m["update"] for m in log] == [1, 2, 3, 4]
+    with pytest.raises(SafeSwarmError, match="another configuration"):
+        train(sc, replace(TINY, lr=1e-3), None, tmp_path / "b", progress=False)
