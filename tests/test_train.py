@@ -89,3 +89,22 @@ def test_resume_continues_exactly_as_the_uninterrupted_run(tmp_path):
     assert [m["update"] for m in log] == [1, 2, 3, 4]
     with pytest.raises(SafeSwarmError, match="another configuration"):
         train(sc, replace(TINY, lr=1e-3), None, tmp_path / "b", progress=False)
+
+
+def test_mappo_learns_to_land_one_drone_within_minutes(tmp_path):
+    """From a fresh actor to landing: success of the deterministic policy on held-out
+    evaluation episodes, before training and after ~220 updates (about 2 minutes here)."""
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.evaluation.runner import run_episodes
+    from safeswarm.policies import resolve
+    from safeswarm.safety import SafetyConfig
+
+    sc = load("single")
+    cfg = TrainConfig(worlds=1024, rollout=16, updates=220, checkpoint_every=220)
+    untrained = train(sc, replace(cfg, updates=1), SafetyConfig(), tmp_path / "before", progress=False)
+    history = train(sc, cfg, SafetyConfig(), tmp_path / "run", progress=False)
+    env = LandingEnv(sc, 200, SafetyConfig())
+    before = run_episodes(env, resolve(str(tmp_path / "before"), env), 200, seed=5, progress=False)
+    after = run_episodes(env, resolve(str(tmp_path / "run"), env), 200, seed=5, progress=False)
+    assert untrained and before["success"].mean() <= 0.1
+    assert after["success"].mean() >= 0.8, (after["success"].mean(), history[-1])

@@ -194,9 +194,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--out", help="run folder (default: runs/SCENARIO-ALGO-SAFETY-sSEED)")
     tr.add_argument("--worlds", type=_positive_int, help="environments at once (default: 1024)")
-    tr.add_argument("--rollout", type=_positive_int, help="steps per world per update (default: 32)")
+    tr.add_argument("--rollout", type=_positive_int, help="steps per world per update (default: 16)")
     tr.add_argument("--updates", type=_positive_int, help="updates (default: 200)")
-    tr.add_argument("--lr", type=float, help="learning rate (default: 3e-4)")
+    tr.add_argument("--lr", type=float, help="learning rate (default: 1e-3)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=cmd_train)
 

@@ -28,4 +28,10 @@ def resolve(name: str, env: LandingEnv) -> Policy:
                                                    maxval=sc.max_speed)
     if name == "hover":
         return lambda key, obs: 0.0 * obs[..., :3]
-    raise SafeSwarmError(f"--policy {name!r}: unknown policy; known: {', '.join(NAMES)}")
+    from pathlib import Path
+
+    if "/" in name or Path(name).is_dir():
+        from safeswarm.policies.learned import load_policy
+
+        return load_policy(name, env)
+    raise SafeSwarmError(f"--policy {name!r}: unknown policy; known: {', '.join(NAMES)}, or a run folder")

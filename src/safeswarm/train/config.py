@@ -15,13 +15,13 @@ class TrainConfig:
     """mappo: centralised critic on the global state; ippo: each drone's critic on its own observation."""
     worlds: int = 1024
     """Environments stepped at once."""
-    rollout: int = 32
+    rollout: int = 16
     """Policy steps per world between updates."""
     updates: int = 200
     """Rollout + update iterations."""
     epochs: int = 4
     minibatches: int = 4
-    lr: float = 3e-4
+    lr: float = 1e-3
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip: float = 0.2

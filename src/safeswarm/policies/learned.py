@@ -1,0 +1,42 @@
+"""A trained policy from its run folder (`policy.npz` + `policy.json`), as a plain function.
+
+Deterministic: the actor's mean velocity, squashed to the speed limit. The file is checked
+against the environment it is asked to fly: a policy trained for another observation layout is
+refused with one line, not run on the wrong inputs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from safeswarm.env.landing_env import LandingEnv
+from safeswarm.errors import SafeSwarmError
+from safeswarm.train import checkpoint
+from safeswarm.train.mappo import N_GAINS
+from safeswarm.train.networks import Actor
+from safeswarm.train.normalize import RunningStats
+
+
+def load_policy(folder: str | Path, env: LandingEnv):
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise SafeSwarmError(f"--policy {folder}: no such run folder (or name a built-in: apf, random, hover)")
+    meta = checkpoint.read_meta(folder, "policy")
+    if meta.get("obs_size") != env.obs_size:
+        raise SafeSwarmError(f"--policy {folder}: trained on observations of size {meta.get('obs_size')} "
+                             f"(k_obstacles {meta.get('k_obstacles')}, k_drones {meta.get('k_drones')}); "
+                             f"scenario {env.scenario.name} gives {env.obs_size}")
+    actor = Actor(tuple(meta["hidden"]), extra=N_GAINS if meta["barriernet"] else 0)
+    like = {"actor": actor.init(jax.random.key(0), jnp.zeros((1, env.obs_size))),
+            "obs_stats": RunningStats.create(env.obs_size)}
+    tree, _ = checkpoint.load(folder, "policy", like)
+    scale = float(meta["max_speed"])
+
+    def act(key, obs):
+        mean, _, _ = actor.apply(tree["actor"], tree["obs_stats"](obs))
+        return scale * jnp.tanh(mean)
+
+    return act
