@@ -19,6 +19,25 @@ def cache_dir() -> Path:
     return Path(root)
 
 
+def _machine_tag() -> str:
+    """A short fingerprint of this CPU: compiled programs are only reused on the same kind.
+
+    XLA:CPU compiles for the host's instruction set, and JAX's cache key does not say which;
+    a cache shared between machines (a home folder on several hosts) would otherwise hand one
+    CPU another's code.
+    """
+    import hashlib
+    import platform
+
+    flags = ""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                flags = " ".join(sorted(line.split(":", 1)[1].split()))
+                break
+    return hashlib.sha256(f"{platform.machine()} {flags}".encode()).hexdigest()[:12]
+
+
 def configure_jax(host_devices: int | None = None) -> None:
     """Enable the persistent compilation cache; optionally split the CPU into host devices."""
     if host_devices is not None and host_devices > 1:
@@ -36,7 +55,7 @@ def configure_jax(host_devices: int | None = None) -> None:
         import crazyflow  # noqa: F401
     import jax
 
-    path = cache_dir() / "jax"
+    path = cache_dir() / f"jax-{_machine_tag()}"
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)

@@ -15,7 +15,7 @@ class RunningStats:
 
     @classmethod
     def create(cls, size: int) -> "RunningStats":
-        return cls(mean=jnp.zeros(size), var=jnp.ones(size), count=jnp.array(1e-4))
+        return cls(mean=jnp.zeros(size), var=jnp.ones(size), count=jnp.array(1e-4, jnp.float32))
 
     def update(self, x: Array, mask: Array | None = None) -> "RunningStats":
         """Merge a batch x (..., size), counting only rows where mask (...) holds."""
