@@ -88,7 +88,7 @@ def test_resume_continues_exactly_as_the_uninterrupted_run(tmp_path):
     log = [json.loads(l) for l in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
     assert [m["update"] for m in log] == [1, 2, 3, 4]
     with pytest.raises(SafeSwarmError, match="another configuration"):
-        train(sc, replace(TINY, lr=1e-3), None, tmp_path / "b", progress=False)
+        train(sc, replace(TINY, lr=TINY.lr / 2), None, tmp_path / "b", progress=False)
 
 
 def test_mappo_learns_to_land_one_drone_within_minutes(tmp_path):

@@ -128,7 +128,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     sc = load(args.scenario)
     check_feasible(sc)
     cfg = TrainConfig(algo=args.algo, seed=args.seed)
-    overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr") if getattr(args, k) is not None}
+    overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "checkpoint_every")
+                 if getattr(args, k) is not None}
     cfg = replace(cfg, **overrides).validate()
     out = Path(args.out or f"runs/{sc.name}-{cfg.algo}-{args.safety}-s{cfg.seed}")
     history = train(sc, cfg, _safety(args.safety), out, progress=not args.quiet)
@@ -197,6 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--rollout", type=_positive_int, help="steps per world per update (default: 16)")
     tr.add_argument("--updates", type=_positive_int, help="updates (default: 200)")
     tr.add_argument("--lr", type=float, help="learning rate (default: 1e-3)")
+    tr.add_argument("--checkpoint-every", type=_positive_int, help="updates between checkpoints (default: 10)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=cmd_train)
 

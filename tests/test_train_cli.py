@@ -1,0 +1,58 @@
+"""`safeswarm train` killed with SIGKILL mid-run resumes and ends exactly as an uninterrupted run."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+def train_args(updates: int = 8) -> list[str]:
+    return ["train", "--scenario", "single", "--worlds", "16", "--rollout", "8", "--updates", str(updates),
+            "--checkpoint-every", "2", "--quiet"]
+
+
+ARGS = train_args()
+
+
+def _cli(*args, **kw):
+    code = "import sys; from safeswarm.cli import main; sys.exit(main(sys.argv[1:]))"
+    return subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"}, **kw)
+
+
+def _metrics(folder):
+    lines = (folder / "metrics.jsonl").read_text().splitlines()
+    return [{k: v for k, v in json.loads(l).items() if k != "wall_s"} for l in lines]
+
+
+def test_kill_9_then_the_same_command_resumes(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert _cli(*ARGS, "--out", str(a)).wait(timeout=600) == 0
+    victim = _cli(*ARGS, "--out", str(b))
+    deadline = time.time() + 600
+    while time.time() < deadline:
+        ck = b / "checkpoint.json"
+        if ck.exists() and json.loads(ck.read_text())["update"] >= 2:
+            break
+        time.sleep(0.05)
+    victim.send_signal(signal.SIGKILL)
+    victim.wait()
+    assert victim.returncode == -signal.SIGKILL
+    assert json.loads((b / "checkpoint.json").read_text())["update"] < 8, "killed too late to test a resume"
+    assert _cli(*ARGS, "--out", str(b)).wait(timeout=600) == 0
+    assert _metrics(a) == _metrics(b)
+    assert not list(b.glob("*.tmp"))
+
+
+def test_a_corrupt_checkpoint_is_one_line_and_exit_2(tmp_path):
+    out = tmp_path / "run"
+    assert _cli(*train_args(2), "--out", str(out)).wait(timeout=600) == 0
+    (out / "checkpoint.npz").write_bytes(b"\x00" * 100)
+    p = _cli(*ARGS, "--out", str(out))
+    _, err = p.communicate(timeout=600)
+    assert p.returncode == 2
+    lines = [l for l in err.decode().splitlines() if l.startswith("safeswarm:")]
+    assert len(lines) == 1 and "corrupt" in lines[0], err.decode()[-500:]
