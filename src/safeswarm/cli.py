@@ -174,7 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("eval", help="evaluate a policy over many episodes",
                         description="Run N episodes of a policy and print success, precision, "
                                     "time and collisions with 95 %% intervals.")
-    ev.add_argument("--policy", default="apf", help="apf | random | hover (default: apf)")
+    ev.add_argument("--policy", default="apf", help="apf | random | hover | a training run folder (default: apf)")
     ev.add_argument("--scenario", default="static", help="built-in name or YAML file (default: static)")
     ev.add_argument("--episodes", type=_positive_int, default=1000, help="episodes (default: 1000)")
     ev.add_argument("--seed", type=int, default=0, help="evaluation seed (default: 0)")
