@@ -42,15 +42,18 @@ class StepInfo:
     final: EpisodeMetrics  # metrics of the episode that ended in each world (valid where done)
     filtered: Filtered  # (B, N) what the safety filter did to the policy's command this step
     agent_done: Array  # (B, N) the drone landed or crashed in this step (its episode ended)
-    final_obs: Observation  # the observation of the state each world ended in (valid where done),
-    # for bootstrapping a value at truncation: `obs` already belongs to the next episode
+    final_obs: Observation  # with `final_obs=True`: the observation of the state each world ended
+    # in (valid where done), for bootstrapping a value at truncation, since `obs` already belongs
+    # to the next episode; otherwise `obs` itself (learners need it, evaluation does not)
 
 
 class LandingEnv:
     """`safety`: the CBF filter between the policy's command and the drones, or None for none."""
 
-    def __init__(self, scenario: Scenario, n_worlds: int, safety: SafetyConfig | None = None):
+    def __init__(self, scenario: Scenario, n_worlds: int, safety: SafetyConfig | None = None,
+                 final_obs: bool = False):
         self.scenario = scenario
+        self.final_obs = final_obs
         self.n_worlds = n_worlds
         self.n_agents = scenario.n_drones
         self.safety = safety
@@ -131,13 +134,12 @@ class LandingEnv:
         done = terminated | truncated
         final = episode_metrics(s, self.scenario.policy_hz, self.scenario.pads.radius)
         active = s.status == FLYING
-        final_obs = self.observe(s, g, active)
+        final_obs = self.observe(s, g, active) if self.final_obs else None
         s_next = self.world.reset_where(s, done)
         g = select_worlds(done, self.world.geometry(s_next), g)
-        active = jnp.where(done[:, None], s_next.status == FLYING, active)
-        obs = self.observe(s_next, g, active)
+        obs = self.observe(s_next, g, jnp.where(done[:, None], s_next.status == FLYING, active))
         info = StepInfo(terms=terms, terminated=terminated, truncated=truncated, final=final, filtered=filtered,
-                        agent_done=flying_before & ~final_obs.active, final_obs=final_obs)
+                        agent_done=flying_before & ~active, final_obs=obs if final_obs is None else final_obs)
         return s_next, obs, terms.total(), done, info
 
     @partial(jax.jit, static_argnums=0)

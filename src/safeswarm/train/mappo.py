@@ -52,6 +52,8 @@ class RunnerState:
 
 class MAPPO:
     def __init__(self, env: LandingEnv, cfg: TrainConfig):
+        if not env.final_obs:
+            raise ValueError("MAPPO needs LandingEnv(..., final_obs=True) to bootstrap truncated episodes")
         self.env, self.cfg = env, cfg.validate()
         self.n = env.n_agents
         self.actor = Actor(cfg.hidden, extra=N_GAINS if cfg.barriernet else 0, init_log_std=cfg.init_log_std)

@@ -70,7 +70,7 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
     else:
         _write_text(config_path, json.dumps(described, indent=2) + "\n")
 
-    env = LandingEnv(sc, cfg.worlds, safety)
+    env = LandingEnv(sc, cfg.worlds, safety, final_obs=True)
     algo = MAPPO(env, cfg)
     rs = algo.init(jax.random.key(cfg.seed))
     log_path = out / "metrics.jsonl"
