@@ -141,6 +141,17 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from safeswarm.report.training import training_figure
+
+    run = Path(args.run)
+    if not run.is_dir():
+        raise SafeSwarmError(f"report {args.run}: no such run folder")
+    out = training_figure(run, Path(args.out) if args.out else None)
+    print(f"wrote {out}")
+    return 0
+
+
 def cmd_scenario(args: argparse.Namespace) -> int:
     import yaml
 
@@ -201,6 +212,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--checkpoint-every", type=_positive_int, help="updates between checkpoints (default: 10)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=cmd_train)
+
+    rp = sub.add_parser("report", help="training curves of a run folder (PNG)",
+                        description="Agent reward, value loss, success and collision rate over training.")
+    rp.add_argument("run", help="a folder written by `safeswarm train`")
+    rp.add_argument("--out", help="PNG file (default: RUN/training.png)")
+    rp.set_defaults(func=cmd_report)
 
     bench = sub.add_parser("bench", help="benchmarks", description="Throughput benchmarks.")
     bsub = bench.add_subparsers(dest="bench", required=True)

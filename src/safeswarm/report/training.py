@@ -1,0 +1,72 @@
+"""`safeswarm report RUN`: the paper's training figures from a run folder's metrics log.
+
+Agent reward and value loss over training (the paper's Fig. 4 and 5), plus episode success and
+collision rate, against agent-steps; a light moving average over the raw per-update points.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from safeswarm.errors import SafeSwarmError
+
+PANELS = (("reward", "agent reward per step"), ("value_loss", "value loss"),
+          ("success_rate", "episode success"), ("collision_rate", "episode collision rate"))
+
+
+def read_metrics(run: Path) -> list[dict]:
+    path = run / "metrics.jsonl"
+    if not path.exists():
+        raise SafeSwarmError(f"{run}: no metrics.jsonl (not a training run folder)")
+    rows = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            raise SafeSwarmError(f"{path}:{n}: not a JSON line") from None
+    if not rows:
+        raise SafeSwarmError(f"{path}: empty: the run has not finished an update yet")
+    return rows
+
+
+def smooth(y: np.ndarray, window: int) -> np.ndarray:
+    if window <= 1 or len(y) < window:
+        return y
+    kernel = np.ones(window) / window
+    head = np.array([y[: i + 1].mean() for i in range(window - 1)])
+    return np.concatenate([head, np.convolve(y, kernel, mode="valid")])
+
+
+def training_figure(run: Path, out: Path | None = None) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_metrics(run)
+    x = np.array([r["agent_steps"] for r in rows], float) / 1e6
+    fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), constrained_layout=True)
+    window = max(1, len(rows) // 25)
+    for ax, (key, label) in zip(axes.ravel(), PANELS):
+        y = np.array([r[key] for r in rows], float)
+        ax.plot(x, y, color="0.75", lw=0.8, label="per update")
+        ax.plot(x, smooth(y, window), color="C0", lw=1.8, label=f"mean of {window}")
+        ax.set_title(label)
+        ax.set_xlabel("agent-steps (millions)")
+        ax.grid(alpha=0.3)
+        if key.endswith("rate"):
+            ax.set_ylim(-0.02, 1.02)
+    axes[0, 0].legend(loc="lower right", fontsize=8)
+    fig.suptitle(f"training: {run.name}")
+    out = out or run / "training.png"
+    tmp = out.with_name(out.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, out)
+    return out

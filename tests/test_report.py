@@ -1,0 +1,37 @@
+"""Training curves from a run folder's metrics log."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from safeswarm.cli import main
+from safeswarm.errors import SafeSwarmError
+from safeswarm.report.training import read_metrics, training_figure
+
+
+def _run(tmp_path, n=30):
+    run = tmp_path / "run"
+    run.mkdir()
+    rows = [{"update": u + 1, "agent_steps": (u + 1) * 4096, "reward": 0.01 * u, "value_loss": 1.0 / (u + 1),
+             "success_rate": min(1.0, u / 20), "collision_rate": max(0.0, 0.5 - u / 40)} for u in range(n)]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return run
+
+
+def test_figure_is_written_as_png(tmp_path):
+    out = training_figure(_run(tmp_path))
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert out.stat().st_size > 10_000
+
+
+def test_bad_run_folders_are_one_line_errors(tmp_path, capsys):
+    with pytest.raises(SafeSwarmError, match="no metrics.jsonl"):
+        read_metrics(tmp_path)
+    run = _run(tmp_path)
+    (run / "metrics.jsonl").write_text('{"update": 1}\nnot json\n')
+    with pytest.raises(SafeSwarmError, match=r"metrics.jsonl:2: not a JSON line"):
+        read_metrics(run)
+    assert main(["report", str(tmp_path / "nowhere")]) == 2
+    assert "no such run folder" in capsys.readouterr().err
