@@ -34,10 +34,22 @@ MAX_ACCEL = 2.0  # m/s^2: slew limit of the reference velocity (about 12 degrees
 
 @contextlib.contextmanager
 def _quiet():
-    # crazyflow/MuJoCo print warnings about optional back-ends on every Sim; they are noise here.
-    with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
-        warnings.simplefilter("ignore")
-        yield
+    # crazyflow/MuJoCo print warnings about optional back-ends and model specs on every Sim
+    # (MuJoCo's from C, past Python's sys.stderr); they are noise here. Errors still raise.
+    import os
+    import sys
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+        with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 def make_sim(model: str, dynamics: str, n_worlds: int, n_drones: int, freq: int):
