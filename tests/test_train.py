@@ -108,3 +108,16 @@ def test_mappo_learns_to_land_one_drone_within_minutes(tmp_path):
     after = run_episodes(env, resolve(str(tmp_path / "run"), env), 200, seed=5, progress=False)
     assert untrained and before["success"].mean() <= 0.1
     assert after["success"].mean() >= 0.8, (after["success"].mean(), history[-1])
+
+
+def test_two_devices_train_and_resume_exactly(tmp_path):
+    assert len(jax.devices()) >= 2
+    sc = load("single")
+    two = replace(TINY, devices=2, worlds=16)
+    straight = train(sc, two, None, tmp_path / "a", progress=False)
+    train(sc, two, None, tmp_path / "b", progress=False, stop_after=2)
+    resumed = train(sc, two, None, tmp_path / "b", progress=False)
+    keys = ("reward", "value_loss", "policy_loss", "success_rate")
+    assert [[m[k] for k in keys] for m in straight] == [[m[k] for k in keys] for m in resumed]
+    with pytest.raises(SafeSwarmError, match="devices: must divide worlds"):
+        replace(two, worlds=15, minibatches=1).validate()

@@ -128,7 +128,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     sc = load(args.scenario)
     check_feasible(sc)
     cfg = TrainConfig(algo=args.algo, seed=args.seed)
-    overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "checkpoint_every")
+    overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "checkpoint_every", "devices")
                  if getattr(args, k) is not None}
     cfg = replace(cfg, **overrides).validate()
     out = Path(args.out or f"runs/{sc.name}-{cfg.algo}-{args.safety}-s{cfg.seed}")
@@ -210,6 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--updates", type=_positive_int, help="updates (default: 200)")
     tr.add_argument("--lr", type=float, help="learning rate (default: 1e-3)")
     tr.add_argument("--checkpoint-every", type=_positive_int, help="updates between checkpoints (default: 10)")
+    tr.add_argument("--devices", type=_positive_int,
+                    help="XLA host devices sharing the worlds, data parallel (default: 1; 2 on a 2-core CPU "
+                         "is about 1.3x faster)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=cmd_train)
 
@@ -253,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from safeswarm.runtime import configure_jax
 
-    configure_jax()
+    configure_jax(host_devices=getattr(args, "devices", None))
     try:
         return args.func(args)
     except SafeSwarmError as err:

@@ -36,16 +36,21 @@ class TrainConfig:
     """The actor also emits the safety filter's class-K gains (BarrierNet)."""
     checkpoint_every: int = 10
     """Updates between checkpoints."""
+    devices: int = 1
+    """XLA host devices sharing the worlds (data parallel; 2 uses both cores of a 2-core CPU)."""
     seed: int = 0
 
     def validate(self) -> "TrainConfig":
         if self.algo not in ALGOS:
             raise SafeSwarmError(f"algo: unknown {self.algo!r}; known: {', '.join(ALGOS)}")
-        for f in ("worlds", "rollout", "updates", "epochs", "minibatches", "checkpoint_every"):
+        for f in ("worlds", "rollout", "updates", "epochs", "minibatches", "checkpoint_every", "devices"):
             if getattr(self, f) < 1:
                 raise SafeSwarmError(f"{f}: must be >= 1 (got {getattr(self, f)})")
-        if (self.worlds * self.rollout) % self.minibatches:
-            raise SafeSwarmError(f"minibatches: must divide worlds x rollout ({self.worlds * self.rollout})")
+        if self.worlds % self.devices:
+            raise SafeSwarmError(f"devices: must divide worlds ({self.worlds})")
+        if (self.worlds // self.devices * self.rollout) % self.minibatches:
+            raise SafeSwarmError(f"minibatches: must divide worlds / devices x rollout "
+                                 f"({self.worlds // self.devices * self.rollout})")
         for f in ("lr", "clip", "max_grad_norm"):
             if not getattr(self, f) > 0:
                 raise SafeSwarmError(f"{f}: must be > 0 (got {getattr(self, f)})")

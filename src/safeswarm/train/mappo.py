@@ -25,6 +25,8 @@ from safeswarm.train.networks import Actor, Critic, entropy, gaussian_log_prob
 from safeswarm.train.normalize import RunningStats
 
 N_GAINS = 3  # class-K gains per constraint kind, when the actor emits them
+METRICS = ("reward", "value_loss", "policy_loss", "entropy", "episodes", "success_rate", "collision_rate",
+           "intervention_rate")
 
 
 @struct.dataclass
@@ -51,7 +53,11 @@ class RunnerState:
 
 
 class MAPPO:
-    def __init__(self, env: LandingEnv, cfg: TrainConfig):
+    """`env` holds the worlds of one device; with `devices` > 1 every device steps its own
+    `env.n_worlds` worlds and the gradients, normalisers and metrics are averaged across them."""
+
+    def __init__(self, env: LandingEnv, cfg: TrainConfig, devices: int = 1):
+        self.devices = devices
         if not env.final_obs:
             raise ValueError("MAPPO needs LandingEnv(..., final_obs=True) to bootstrap truncated episodes")
         self.env, self.cfg = env, cfg.validate()
@@ -81,9 +87,9 @@ class MAPPO:
         return self.critic.apply(params.critic, stats(self.critic_input(obs)))
 
     # -- init ---------------------------------------------------------------------------------
-    def init(self, key: Array) -> RunnerState:
+    def _init(self, key: Array, local: bool = False) -> RunnerState:
         k_env, k_a, k_c, key = jax.random.split(key, 4)
-        env_state, obs = self.env.reset(k_env)
+        env_state, obs = self.env.reset(self._local_key(k_env) if local else k_env)
         params = Params(actor=self.actor.init(k_a, jnp.zeros((1, self.env.obs_size))),
                         critic=self.critic.init(k_c, jnp.zeros((1, self.critic_size))))
         learner = Learner(params=params, opt_state=self.tx.init(params),
@@ -92,8 +98,72 @@ class MAPPO:
         return RunnerState(learner=learner, env_state=env_state, obs=obs, key=key, update=jnp.array(0))
 
     # -- one iteration ------------------------------------------------------------------------
+    # -- across devices -----------------------------------------------------------------------
+    def _total(self, x):
+        return jax.lax.psum(x, "d") if self.devices > 1 else x
+
+    def _mean(self, x):
+        return jax.lax.pmean(x, "d") if self.devices > 1 else x
+
+    def _local_key(self, key: Array) -> Array:
+        return jax.random.fold_in(key, jax.lax.axis_index("d")) if self.devices > 1 else key
+
+    def _specs(self, tree, batched_size: int):
+        """Partition specs: the environments and observations split along the world axis, the
+        learner, key and counters replicated; metrics (a dict of scalars) replicated."""
+        from jax.sharding import PartitionSpec as P
+
+        def by_shape(x):
+            return P("d") if getattr(x, "ndim", 0) >= 1 and x.shape[0] == batched_size else P()
+
+        if isinstance(tree, RunnerState):
+            rep = lambda t: jax.tree.map(lambda _: P(), t)
+            return RunnerState(learner=rep(tree.learner), env_state=jax.tree.map(by_shape, tree.env_state),
+                               obs=jax.tree.map(lambda _: P("d"), tree.obs), key=P(), update=P())
+        if isinstance(tree, tuple):
+            return tuple(self._specs(t, batched_size) for t in tree)
+        if isinstance(tree, dict):
+            return jax.tree.map(lambda _: P(), tree)
+        return jax.tree.map(lambda _: P(), tree)  # a key
+
+    def _sharded(self, fn, args_like, out_like):
+        """fn run on every device over its part of the world axis (shard_map)."""
+        from jax.sharding import Mesh
+
+        mesh = Mesh(jax.devices()[: self.devices], ("d",))
+        big = self.env.n_worlds * self.devices
+        return jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=(self._specs(args_like, big),),
+                                     out_specs=self._specs(out_like, big), check_vma=False))
+
+    def init(self, key: Array) -> RunnerState:
+        if self.devices == 1:
+            return self._init(key)
+        shapes = jax.eval_shape(self._init, key)
+        # Global shapes: the world axis of every device side by side.
+        wide = lambda x: jax.ShapeDtypeStruct((x.shape[0] * self.devices,) + x.shape[1:], x.dtype)
+        env_wide = lambda x: wide(x) if x.ndim and x.shape[0] == self.env.n_worlds else x
+        glob = shapes.replace(env_state=jax.tree.map(env_wide, shapes.env_state), obs=jax.tree.map(wide, shapes.obs))
+        fn = self._sharded(lambda k: self._init(k, local=True), key, glob)
+        return fn(key)
+
     @partial(jax.jit, static_argnums=0)
+    def _iterate_one(self, rs: RunnerState) -> tuple[RunnerState, dict]:
+        return self._iterate(rs)
+
     def iterate(self, rs: RunnerState) -> tuple[RunnerState, dict]:
+        if self.devices == 1:
+            return self._iterate_one(rs)
+        if not hasattr(self, "_iterate_many"):
+            out = jax.eval_shape(self._iterate_one_shape, rs)
+            self._iterate_many = self._sharded(self._iterate, rs, out)
+        return self._iterate_many(rs)
+
+    def _iterate_one_shape(self, rs):
+        # Shapes of one iteration's output in the global view: the same as its input for the
+        # state, scalars for the metrics.
+        return rs, {k: jax.ShapeDtypeStruct((), jnp.float32) for k in METRICS}
+
+    def _iterate(self, rs: RunnerState) -> tuple[RunnerState, dict]:
         cfg, env = self.cfg, self.env
         lr = rs.learner
 
@@ -112,6 +182,7 @@ class MAPPO:
             return (s, nxt), out
 
         key, k_roll, k_upd = jax.random.split(rs.key, 3)
+        k_roll, k_upd = self._local_key(k_roll), self._local_key(k_upd)
         (env_state, obs), traj = jax.lax.scan(step, (rs.env_state, rs.obs), jax.random.split(k_roll, cfg.rollout))
         last_value = self.value(lr.params, lr.critic_stats, obs)
         done = traj["done"][..., None]
@@ -120,15 +191,16 @@ class MAPPO:
         mask = traj["active"]
 
         # Normalisers move with the data, once per rollout, before the update that uses them.
-        obs_stats = lr.obs_stats.update(traj["local"], mask)
-        critic_stats = lr.critic_stats.update(traj["critic_in"], mask)
+        obs_stats = lr.obs_stats.update(traj["local"], mask, self._total)
+        critic_stats = lr.critic_stats.update(traj["critic_in"], mask, self._total)
 
         flat = lambda x: x.reshape((-1,) + x.shape[3:]) if x.ndim >= 3 else x.reshape(-1)
         batch = {k: flat(traj[k]) for k in ("local", "critic_in", "z", "logp", "value")}
         batch.update(adv=adv.reshape(-1), ret=ret.reshape(-1), mask=mask.reshape(-1).astype(jnp.float32))
         m = batch["mask"]
-        a_mean = jnp.sum(batch["adv"] * m) / jnp.maximum(m.sum(), 1)
-        a_std = jnp.sqrt(jnp.sum(((batch["adv"] - a_mean) ** 2) * m) / jnp.maximum(m.sum(), 1))
+        count = jnp.maximum(self._total(m.sum()), 1)
+        a_mean = self._total(jnp.sum(batch["adv"] * m)) / count
+        a_std = jnp.sqrt(self._total(jnp.sum(((batch["adv"] - a_mean) ** 2) * m)) / count)
         batch["adv"] = (batch["adv"] - a_mean) / (a_std + 1e-8)
 
         def loss_fn(params, mb):
@@ -155,25 +227,29 @@ class MAPPO:
                 params, opt_state = carry
                 mb = jax.tree.map(lambda x: x[idx], batch)
                 (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb)
+                grads = self._mean(grads)
                 updates, opt_state = self.tx.update(grads, opt_state, params)
                 return (optax.apply_updates(params, updates), opt_state), aux
 
             return jax.lax.scan(minibatch, (params, opt_state), perm)
 
         (params, opt_state), aux = jax.lax.scan(epoch, (lr.params, lr.opt_state), jax.random.split(k_upd, cfg.epochs))
-        pg, vf, ent = (x.mean() for x in aux)
+        pg, vf, ent = (self._mean(x.mean()) for x in aux)
 
+        t = self._total
         ended = traj["done"]
-        n_ended = jnp.maximum(ended.sum(), 1)
+        n_ended = jnp.maximum(t(ended.sum()), 1)
         ep_success = jnp.all(traj["success"], -1)
         ep_collided = jnp.any(traj["collided"], -1)
+        flown = jnp.maximum(t(mask.sum()), 1)
         metrics = {
-            "reward": jnp.sum(traj["reward"] * mask) / jnp.maximum(mask.sum(), 1),
+            "reward": t(jnp.sum(traj["reward"] * mask)) / flown,
             "value_loss": vf, "policy_loss": pg, "entropy": ent,
-            "episodes": ended.sum(),
-            "success_rate": jnp.sum(ep_success * ended) / n_ended,
-            "collision_rate": jnp.sum(ep_collided * ended) / n_ended,
-            "intervention_rate": jnp.sum(traj["intervened"]) / jnp.maximum(mask.sum(), 1),
+            "episodes": t(ended.sum()).astype(jnp.float32),
+            "success_rate": t(jnp.sum(ep_success * ended)) / n_ended,
+            "collision_rate": t(jnp.sum(ep_collided * ended)) / n_ended,
+            "intervention_rate": t(jnp.sum(traj["intervened"])) / flown,
         }
+        metrics = {k: metrics[k].astype(jnp.float32) for k in METRICS}
         learner = Learner(params=params, opt_state=opt_state, obs_stats=obs_stats, critic_stats=critic_stats)
         return RunnerState(learner=learner, env_state=env_state, obs=obs, key=key, update=rs.update + 1), metrics

@@ -65,13 +65,17 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
             previous = json.loads(config_path.read_text())
         except ValueError as e:
             raise SafeSwarmError(f"{config_path}: not readable ({e})") from None
-        if previous != json.loads(json.dumps(described)):
+        # The same run may be extended (more updates); anything else is another run.
+        strip = lambda d: {**d, "train": {k: v for k, v in d["train"].items() if k != "updates"}}
+        if strip(previous) != strip(json.loads(json.dumps(described))):
             raise SafeSwarmError(f"{out}: holds a run with another configuration; use a new --out")
-    else:
-        _write_text(config_path, json.dumps(described, indent=2) + "\n")
+    _write_text(config_path, json.dumps(described, indent=2) + "\n")
 
-    env = LandingEnv(sc, cfg.worlds, safety, final_obs=True)
-    algo = MAPPO(env, cfg)
+    if cfg.devices > len(jax.devices()):
+        raise SafeSwarmError(f"devices: {cfg.devices} asked, JAX has {len(jax.devices())} "
+                             "(the CLI's --devices sets them up before JAX starts)")
+    env = LandingEnv(sc, cfg.worlds // cfg.devices, safety, final_obs=True)
+    algo = MAPPO(env, cfg, devices=cfg.devices)
     rs = algo.init(jax.random.key(cfg.seed))
     log_path = out / "metrics.jsonl"
     history: list[dict] = []
