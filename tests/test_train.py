@@ -66,7 +66,11 @@ def test_checkpoint_round_trip_and_bad_files(tmp_path):
     assert not list(tmp_path.glob("*.tmp"))
     with pytest.raises(SafeSwarmError, match="shape"):
         checkpoint.load(tmp_path, "ck", {**tree, "w": jnp.zeros((3, 3))})
-    (tmp_path / "ck.npz").write_bytes(b"not a zip at all")
+    # Killed after writing the next arrays but before their JSON: the last complete one loads.
+    (tmp_path / "ck-8-abcdef.npz").write_bytes(b"half a file")
+    back, meta = checkpoint.load(tmp_path, "ck", tree)
+    assert meta["update"] == 7
+    (tmp_path / meta["arrays"]).write_bytes(b"not a zip at all")
     with pytest.raises(SafeSwarmError, match="corrupt"):
         checkpoint.load(tmp_path, "ck", tree)
     with pytest.raises(SafeSwarmError, match="no such checkpoint"):

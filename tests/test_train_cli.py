@@ -50,7 +50,8 @@ def test_kill_9_then_the_same_command_resumes(tmp_path):
 def test_a_corrupt_checkpoint_is_one_line_and_exit_2(tmp_path):
     out = tmp_path / "run"
     assert _cli(*train_args(2), "--out", str(out)).wait(timeout=600) == 0
-    (out / "checkpoint.npz").write_bytes(b"\x00" * 100)
+    for f in out.glob("checkpoint-*.npz"):
+        f.write_bytes(b"\x00" * 100)
     p = _cli(*ARGS, "--out", str(out))
     _, err = p.communicate(timeout=600)
     assert p.returncode == 2

@@ -137,7 +137,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         last = history[-1]
         print(f"{out}: update {last['update']}, success {last['success_rate']:.1%}, "
               f"collisions {last['collision_rate']:.1%}, reward {last['reward']:.4f}")
-    print(f"policy: {out / 'policy.npz'} (evaluate with --policy {out})")
+    print(f"policy: {out / 'policy.json'} (evaluate with --policy {out})")
     return 0
 
 
@@ -199,7 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("train", help="train a landing policy (MAPPO or IPPO) through the safety filter",
                         description="Train in a run folder: config.json, metrics.jsonl, atomic checkpoints "
-                                    "(plain arrays + JSON), policy.npz. Run the same command again to resume.")
+                                    "(plain arrays + JSON), policy.json. Run the same command again to resume.")
     tr.add_argument("--scenario", default="static", help="built-in name or YAML file (default: static)")
     tr.add_argument("--algo", choices=["mappo", "ippo"], default="mappo", help="(default: mappo)")
     tr.add_argument("--safety", choices=["cbf", "none"], default="cbf", help="(default: cbf)")

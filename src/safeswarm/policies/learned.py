@@ -1,4 +1,4 @@
-"""A trained policy from its run folder (`policy.npz` + `policy.json`), as a plain function.
+"""A trained policy from its run folder (`policy.json` and the arrays it names), as a plain function.
 
 Deterministic: the actor's mean velocity, squashed to the speed limit. The file is checked
 against the environment it is asked to fly: a policy trained for another observation layout is

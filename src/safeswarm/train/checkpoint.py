@@ -1,7 +1,10 @@
-"""Checkpoints as plain arrays + JSON: `NAME.npz` holds every leaf of the learner state under
-its pytree path, `NAME.json` the config, scenario, step count and a fingerprint of the arrays'
-names and shapes. Written atomically (temporary file, then rename), never pickled; loading
-checks that the file matches the structure the caller expects and says which part does not.
+"""Checkpoints as plain arrays + JSON: `NAME-TAG.npz` holds every leaf of a pytree under its
+path, `NAME.json` names that file and holds the caller's metadata and a fingerprint of the
+arrays' names and shapes. Each file is written atomically (temporary file, then rename), the
+arrays under a new name first and the JSON last, so the JSON always describes a complete file
+whenever the writer is killed; older array files go once the new JSON is in place. Never
+pickled; loading checks that the arrays match the structure the caller expects and says which
+part does not.
 """
 
 from __future__ import annotations
@@ -46,10 +49,15 @@ def _atomic(path: Path, write) -> None:
 def save(folder: Path, name: str, tree, meta: dict) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     arrays = _flatten(tree)
-    _atomic(folder / f"{name}.npz", lambda f: np.savez(f, **arrays))
-    info = {"format": FORMAT, "fingerprint": fingerprint(arrays), **meta}
-    # The JSON goes last: a checkpoint counts only once both files are complete.
+    digest = fingerprint(arrays)
+    tag = f"{meta.get('update', 0)}-{hashlib.sha256(str(sorted(meta.items())).encode()).hexdigest()[:6]}"
+    data_name = f"{name}-{tag}.npz"
+    _atomic(folder / data_name, lambda f: np.savez(f, **arrays))
+    info = {"format": FORMAT, "arrays": data_name, "fingerprint": digest, **meta}
     _atomic(folder / f"{name}.json", lambda f: f.write((json.dumps(info, indent=2) + "\n").encode()))
+    for old in folder.glob(f"{name}-*.npz"):
+        if old.name != data_name:
+            old.unlink(missing_ok=True)
 
 
 def read_meta(folder: Path, name: str) -> dict:
@@ -68,7 +76,7 @@ def read_meta(folder: Path, name: str) -> dict:
 def load(folder: Path, name: str, like):
     """The tree saved as `name`, with the structure (and dtypes) of `like`."""
     meta = read_meta(folder, name)
-    path = folder / f"{name}.npz"
+    path = folder / str(meta.get("arrays", f"{name}.npz"))
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}

@@ -2,8 +2,8 @@
 
     OUT/config.json        the resolved training config, scenario and safety settings
     OUT/metrics.jsonl      one line per update
-    OUT/checkpoint.npz|json  the whole runner state (learner, environments, PRNG key)
-    OUT/policy.npz|json    the actor and its observation normaliser, for `--policy OUT`
+    OUT/checkpoint.json (+ checkpoint-*.npz)  the whole runner state (learner, environments, key)
+    OUT/policy.json (+ policy-*.npz)          the actor and its normaliser, for `--policy OUT`
 
 The same command on a folder with a checkpoint resumes from it; since the checkpoint holds the
 environments and the key too, the resumed run continues exactly as the uninterrupted one would.
@@ -80,8 +80,8 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
     log_path = out / "metrics.jsonl"
     history: list[dict] = []
     if (out / "checkpoint.json").exists():
-        rs, meta = checkpoint.load(out, "checkpoint", rs)
-        done = int(meta["update"])
+        rs, _ = checkpoint.load(out, "checkpoint", rs)
+        done = int(rs.update)
         if log_path.exists():  # lines written after the checkpoint are redone
             history = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()][:done]
         _write_text(log_path, "".join(json.dumps(h) + "\n" for h in history))
