@@ -292,9 +292,8 @@ def solve_sparse(xp, u_nom, a, b, valid, lo, hi, brake=None, yielding=None, capa
         u, infeasible, slack = u0.copy(), np.zeros(n, bool), zero
         if cols.size:
             sub = lambda x: None if x is None else x[..., cols]
-            u_c, inf_c, slack_c = _core(np, *[sub(x) for x in (u0, a_t, b_t, live_t, lo_t, hi_t, target, yield_t)], *rest)
-            u[:, cols], infeasible[cols], slack = u_c, inf_c, slack.copy()
-            slack[cols] = slack_c
+            u[:, cols], infeasible[cols], slack[cols] = _core(
+                np, *[sub(x) for x in (u0, a_t, b_t, live_t, lo_t, hi_t, target, yield_t)], *rest)
         return _result(np, u, infeasible, slack, u_nom)
     import jax
 

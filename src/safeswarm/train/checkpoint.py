@@ -23,13 +23,15 @@ from safeswarm.errors import SafeSwarmError
 FORMAT = "safeswarm-checkpoint-1"
 
 
+def _is_key(leaf) -> bool:
+    return jax.dtypes.issubdtype(getattr(leaf, "dtype", np.float32), jax.dtypes.prng_key)
+
+
 def _flatten(tree) -> dict[str, np.ndarray]:
+    """Every leaf as a plain array under its pytree path (PRNG keys as their raw data)."""
     leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
-    out = {}
-    for path, leaf in leaves:
-        arr = np.asarray(jax.random.key_data(leaf) if jax.dtypes.issubdtype(getattr(leaf, "dtype", np.float32), jax.dtypes.prng_key) else leaf)
-        out[jax.tree_util.keystr(path)] = arr
-    return out
+    return {jax.tree_util.keystr(path): np.asarray(jax.random.key_data(leaf) if _is_key(leaf) else leaf)
+            for path, leaf in leaves}
 
 
 def fingerprint(arrays: dict[str, np.ndarray]) -> str:
@@ -97,7 +99,7 @@ def load(folder: Path, name: str, like):
     out = []
     for path_, leaf in leaves:
         arr = arrays[jax.tree_util.keystr(path_)]
-        if jax.dtypes.issubdtype(getattr(leaf, "dtype", np.float32), jax.dtypes.prng_key):
+        if _is_key(leaf):
             out.append(jax.random.wrap_key_data(arr))
         else:
             out.append(jax.numpy.asarray(arr, dtype=leaf.dtype))

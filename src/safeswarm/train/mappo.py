@@ -122,9 +122,7 @@ class MAPPO:
                                obs=jax.tree.map(lambda _: P("d"), tree.obs), key=P(), update=P())
         if isinstance(tree, tuple):
             return tuple(self._specs(t, batched_size) for t in tree)
-        if isinstance(tree, dict):
-            return jax.tree.map(lambda _: P(), tree)
-        return jax.tree.map(lambda _: P(), tree)  # a key
+        return jax.tree.map(lambda _: P(), tree)  # a key, or the metrics
 
     def _sharded(self, fn, args_like, out_like):
         """fn run on every device over its part of the world axis (shard_map)."""
