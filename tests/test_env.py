@@ -6,7 +6,7 @@ from pettingzoo.test import parallel_api_test
 
 from safeswarm.env import LandingEnv
 from safeswarm.env.pettingzoo_env import SafeSwarmParallelEnv
-from safeswarm.env.reward import reward_terms
+from safeswarm.env.reward import funnel_distance, reward_terms
 from safeswarm.evaluation.runner import run_episodes
 from safeswarm.evaluation.stats import wilson
 from safeswarm.evaluation.summary import summarize
@@ -16,14 +16,17 @@ from safeswarm.scenario.spec import Reward
 
 
 def test_each_reward_term_equals_a_hand_computation():
-    spec = Reward(lam=0.3, eps=0.1, collision_penalty=-7.0, edge_penalty=-0.2, gamma=-0.05, landing_bonus=4.0)
+    spec = Reward(lam=0.3, eps=0.1, collision_penalty=-7.0, edge_penalty=-0.2, gamma=-0.05, landing_bonus=4.0,
+                  precision_bonus=3.0, precision_scale=0.02, progress=1.5, approach_slope=0.0)
     rel_pad = jnp.array([[[1.0, 2.0, -0.5], [0.0, 0.0, 0.1]]])
     vel = jnp.array([[[0.3, 0.0, -0.4], [0.0, 0.1, 0.0]]])
     obstacles = jnp.array([[[[0.5, 0.0, 0.0], [0.0, 2.0, 0.0]], [[1.0, 1.0, 0.0], [0.1, 0.0, 0.0]]]])
     valid = jnp.array([[[True, True], [True, False]]])
     t = reward_terms(spec, rel_pad, vel, obstacles, valid, below=jnp.array([[True, False]]),
                      crashed_now=jnp.array([[False, True]]), landed_now=jnp.array([[True, False]]),
-                     flying_before=jnp.array([[True, True]]))
+                     flying_before=jnp.array([[True, True]]),
+                     rel_pad_before=jnp.array([[[1.0, 2.0, 0.5], [0.0, 0.3, 0.4]]]),
+                     touchdown_error=jnp.array([[0.01, jnp.nan]]))
     d2 = np.array([1 + 4 + 0.25, 0.01])
     np.testing.assert_allclose(t.encourage[0], 0.3 / (d2 + 0.1), rtol=1e-6)
     alpha = np.array([1 / (0.25 + 0.1), 1 / (2 + 0.1)])  # nearest valid solid; the masked one is ignored
@@ -31,8 +34,15 @@ def test_each_reward_term_equals_a_hand_computation():
     np.testing.assert_allclose(t.velocity[0], -0.05 * v2 * (alpha + 1 / (d2 + 0.1)), rtol=1e-6)
     np.testing.assert_allclose(t.edge[0], [-0.2, 0.0])
     np.testing.assert_allclose(t.penalty[0], [0.0, -7.0])
-    np.testing.assert_allclose(t.landing[0], [4.0, 0.0])
-    np.testing.assert_allclose(t.total()[0], t.encourage[0] + t.velocity[0] + t.edge[0] + t.penalty[0] + t.landing[0])
+    np.testing.assert_allclose(t.landing[0], [4.0 + 3.0 * np.exp(-0.25), 0.0], rtol=1e-6)
+    # Progress: the same distance before and after for the first drone, 0.5 m - 0.1 m closer for the second.
+    np.testing.assert_allclose(t.progress[0], [0.0, 1.5 * 0.4], atol=1e-6)
+    np.testing.assert_allclose(t.total()[0], t.encourage[0] + t.velocity[0] + t.edge[0] + t.penalty[0]
+                               + t.landing[0] + t.progress[0])
+    # The approach funnel: wanted height slope x horizontal distance, capped.
+    funnel = Reward(approach_slope=1.0, approach_height=0.8)
+    np.testing.assert_allclose(funnel_distance(funnel, jnp.array([[0.3, 0.4, 0.9], [3.0, 4.0, 0.8], [0.0, 0.0, 0.2]])),
+                               [np.sqrt(0.25 + 0.16), 5.0, 0.2], rtol=1e-6)
     done = reward_terms(spec, rel_pad, vel, obstacles, valid, jnp.array([[True, True]]), jnp.array([[True, True]]),
                         jnp.array([[True, True]]), flying_before=jnp.array([[False, False]]))
     assert float(jnp.abs(done.total()).max()) == 0.0  # finished drones earn nothing

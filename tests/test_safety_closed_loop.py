@@ -17,7 +17,7 @@ from helpers import fixed, place_drone
 from safeswarm.env.landing_env import LandingEnv
 from safeswarm.safety import SafetyConfig
 from safeswarm.scenario.spec import Arena, Sensing
-from safeswarm.world.world import DRONE, OBSTACLE, PEDESTRIAN
+from safeswarm.world.world import DRONE, FLYING, OBSTACLE, PEDESTRIAN
 
 FAR = [(-3.5, -3.5, 1.0), (3.5, -3.5, 1.0), (-3.5, 3.5, 1.0), (3.5, 3.5, 1.0)]
 PARKED = np.array([[-3.6, 0.0], [3.6, 0.0], [0.0, 3.6]], np.float32)  # pedestrians out of the way
@@ -44,13 +44,15 @@ def stage(env, drones, peds=None, goals=None, speeds=None):
 
 
 def fly(env, s, command, steps):
-    """Hold the nominal command (4, 3) for `steps` policy steps; the log of what happened."""
+    """Hold the nominal command (4, 3) for `steps` policy steps; the log of what happened: per
+    step, what the filter did and the drone positions, pedestrian positions and reference
+    velocities it decided on (the state before the step), and whether each drone still flew."""
     action = jnp.asarray(command, jnp.float32)[None]
     log = []
     for _ in range(steps):
-        before = env.world.ref_vel(s)[0]
+        before = (env.world.drone_pos(s)[0], s.crowd.pos[0], env.world.ref_vel(s)[0], s.status[0] == FLYING)
         s, _, _, _, info = env.step_once(s, action)
-        log.append(jax.device_get((info.filtered, env.world.drone_pos(s)[0], s.crowd.pos[0], before)))
+        log.append(jax.device_get((info.filtered, *before)))
     return s, log
 
 
@@ -63,9 +65,9 @@ def test_head_on_swap_neither_collides_nor_deadlocks_silently(env):
     s = stage(env, drones)
     s, log = fly(env, s, [[0.8, 0, 0], [-0.8, 0, 0], [0, 0, 0], [0, 0, 0]], 100)
     assert events(s, 0) & DRONE == 0 and events(s, 1) & DRONE == 0
-    gaps = [np.linalg.norm(p[0] - p[1]) for _, p, _, _ in log]
+    gaps = [np.linalg.norm(p[0] - p[1]) for _, p, _, _, _ in log]
     assert min(gaps) > 2 * env.scenario.drones.radius
-    assert any(f.changed[0, 0] for f, _, _, _ in log), "the filter must have acted"
+    assert any(f.changed[0, 0] for f, _, _, _, _ in log), "the filter must have acted"
 
 
 def test_four_drones_crossing_at_one_point(env):
@@ -75,7 +77,7 @@ def test_four_drones_crossing_at_one_point(env):
     for i in range(4):
         assert events(s, i) & (DRONE | OBSTACLE) == 0, (i, events(s, i))
     r = env.scenario.drones.radius
-    for _, p, _, _ in log:
+    for _, p, _, _, _ in log:
         d = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(4) * 9
         assert d.min() > 2 * r
 
@@ -107,7 +109,7 @@ def test_three_pedestrians_converging_on_a_drone(env):
     hit = events(s, 0) & PEDESTRIAN
     explained = bool(np.asarray(s.log)[0, 0, 5])
     assert not hit or explained, "a pedestrian collision the filter did not see coming"
-    assert any(f.changed[0, 0] for f, _, _, _ in log)
+    assert any(f.changed[0, 0] for f, _, _, _, _ in log)
 
 
 def test_pedestrian_faster_than_the_drone_raises_the_flag_and_brakes(env):
@@ -116,13 +118,13 @@ def test_pedestrian_faster_than_the_drone_raises_the_flag_and_brakes(env):
     s = stage(env, drones, peds=[[-2.0, 0.0], PARKED[1], PARKED[2]], goals=[[3.5, 0.0], PARKED[1], PARKED[2]],
               speeds=[2.5, 0.0, 0.0])
     s, log = fly(env, s, [[-0.5, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]], 60)  # nominal: toward it
-    flagged = [f for f, _, _, _ in log if f.infeasible[0, 0]]
+    flagged = [f for f, _, _, _, flying in log if f.infeasible[0, 0] and flying[0]]
     assert flagged, "the filter must say it could not keep the barrier"
     assert any(f.slack_event[0, 0] for f in flagged)
     # Braking, not passing through: on every flagged step the command accelerates away from the
     # pedestrian (it can only slew so fast), never toward it as the nominal asks.
-    for f, p, q, ref in log:
-        if f.infeasible[0, 0]:
+    for f, p, q, ref, flying in log:
+        if f.infeasible[0, 0] and flying[0]:  # a crashed drone is pinned; its filter flies nothing
             away = p[0, :2] - q[0]
             assert float(np.dot(f.u[0, 0, :2] - ref[0, :2], away)) >= -1e-6
     if events(s, 0) & PEDESTRIAN:

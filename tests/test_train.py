@@ -77,6 +77,30 @@ def test_checkpoint_round_trip_and_bad_files(tmp_path):
         checkpoint.load(tmp_path, "missing", tree)
 
 
+def _scalars(folder, tag: str) -> dict[int, float]:
+    """step -> value of one scalar in a folder of TensorBoard event files (TFRecord framing:
+    length, its CRC, the Event proto, its CRC). A step written twice keeps its last value, as
+    TensorBoard shows it; purged steps are dropped by the purge marker TensorBoard honours."""
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    out: dict[int, float] = {}
+    for path in sorted(folder.glob("events.out.tfevents.*")):
+        data = path.read_bytes()
+        i = 0
+        while i < len(data):
+            (n,) = struct.unpack("<Q", data[i:i + 8])
+            ev = event_pb2.Event.FromString(data[i + 12:i + 12 + n])
+            i += 12 + n + 4
+            if ev.HasField("session_log") and ev.session_log.status == ev.session_log.START:
+                out = {s: v for s, v in out.items() if s < ev.step}
+            for v in ev.summary.value:
+                if v.tag == tag:
+                    out[ev.step] = v.simple_value
+    return out
+
+
 TINY = TrainConfig(worlds=8, rollout=8, updates=4, epochs=1, minibatches=2, hidden=(16,), checkpoint_every=2)
 
 
@@ -91,6 +115,10 @@ def test_resume_continues_exactly_as_the_uninterrupted_run(tmp_path):
         assert [a[k] for k in keys] == [b[k] for k in keys]
     log = [json.loads(l) for l in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
     assert [m["update"] for m in log] == [1, 2, 3, 4]
+    # TensorBoard: the resumed run's events hold each update once, with the logged values.
+    events = _scalars(tmp_path / "b" / "tb", "train/reward")
+    assert sorted(events) == [m["agent_steps"] for m in log]
+    np.testing.assert_allclose([events[m["agent_steps"]] for m in log], [m["reward"] for m in log], rtol=1e-6)
     with pytest.raises(SafeSwarmError, match="another configuration"):
         train(sc, replace(TINY, lr=TINY.lr / 2), None, tmp_path / "b", progress=False)
 

@@ -62,6 +62,52 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_record(args: argparse.Namespace) -> int:
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.evaluation.record import record, save_recording
+    from safeswarm.policies import resolve
+    from safeswarm.report.trajectories import animate_top_down, plot_3d
+    from safeswarm.scenario import load
+    from safeswarm.world.layout import check_feasible
+
+    sc = load(args.scenario)
+    check_feasible(sc)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    env = LandingEnv(sc, args.episodes, _safety(args.safety))
+    rec = record(env, resolve(args.policy, env), args.episodes, args.seed,
+                 meta={"policy": args.policy, "safety": args.safety})
+    save_recording(rec, out / "recording.npz")
+    print(f"wrote {out / 'recording.npz'} ({args.episodes} episode(s), seed {args.seed})")
+    for e in range(args.episodes):
+        suffix = "" if args.episodes == 1 else f"-{e}"
+        print(f"wrote {plot_3d(rec, e, out / f'trajectory-3d{suffix}.png')}")
+        if not args.no_animation:
+            print(f"wrote {animate_top_down(rec, e, out / f'landing{suffix}.gif')}")
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    import time
+
+    from safeswarm.report import suite
+
+    t0 = time.perf_counter()
+    out = Path(args.out)
+    if args.train:
+        raise SafeSwarmError("--train: training the whole suite is not built yet; train each method with "
+                             "`safeswarm train` (the shipped policies' commands are in their origin.json)")
+    episodes = args.episodes or (200 if args.quick else 1000)
+    print(f"reproduce: {episodes} episodes per method and scenario, seed {args.seed}")
+    rows = suite.evaluate_suite(episodes, args.seed, args.batch, progress=not args.quiet)
+    images = suite.figures(out, rows, args.seed, animate=not args.no_animation, progress=not args.quiet)
+    md, page = suite.write_report(out, rows, images, suite.command_line(), episodes, args.seed,
+                                  time.perf_counter() - t0)
+    print(suite.terminal_summary(rows))
+    print(f"wrote {md}, {page} and {out / 'results.json'} in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
 def _safety(name: str):
     from safeswarm.safety import SafetyConfig
 
@@ -114,6 +160,38 @@ def cmd_bench_filter(args: argparse.Namespace) -> int:
           f"(overhead {env['overhead'] * 100:.0f} %)")
     if args.json:
         _write_json(args.json, {"scenario": sc.name, "qp": qp, "env": env})
+    return 0
+
+
+def cmd_bench_train(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from safeswarm.bench.train_bench import bench_throughput, time_to_target
+    from safeswarm.scenario import load
+    from safeswarm.train.config import TrainConfig
+
+    sc = load(args.scenario)
+    cfg = replace(TrainConfig(), worlds=args.worlds).validate()
+    safety = _safety(args.safety)
+    rows = []
+    print(f"training throughput, {sc.name} ({sc.n_drones} drones), MAPPO, safety {args.safety}, "
+          f"{cfg.worlds} worlds x {cfg.rollout} steps per update")
+    for d in args.devices:
+        r = bench_throughput(sc, cfg, d, args.seconds, safety)
+        rows.append(r)
+        ratio = "" if not rows[:-1] else f"  ({r['agent_steps_per_s'] / rows[0]['agent_steps_per_s']:.2f}x)"
+        print(f"  {d} device(s): {r['update_s']:.2f} s per update = {r['agent_steps_per_s']:,.0f} agent-steps/s"
+              + ratio, flush=True)
+    result = {"scenario": sc.name, "safety": args.safety, "throughput": rows}
+    if args.target is not None:
+        tt = time_to_target(sc, replace(cfg, devices=max(args.devices), updates=args.max_updates), safety,
+                            args.target, progress=not args.quiet)
+        result["time_to_target"] = tt
+        verdict = "reached" if tt["reached"] else "NOT reached"
+        print(f"time to {args.target:.0%} training success (mean of 5 updates): {verdict} after "
+              f"{tt['updates']} updates, {tt['wall_s']:.0f} s, {tt['agent_steps']:,} agent-steps")
+    if args.json:
+        _write_json(args.json, result)
     return 0
 
 
@@ -197,6 +275,35 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(func=cmd_eval)
 
+    rp2 = sub.add_parser("reproduce", help="the paper's experiment suite, as a report folder",
+                         description="Every method (SafeSwarm, MARLander-style MARL, PPO and TD3 with and "
+                                     "without the barrier, PID + potential field) on the same held-out "
+                                     "episodes of static, moving and crowd; tables beside the paper's "
+                                     "numbers, training curves, 3D trajectories and an animation, as "
+                                     "OUT/index.md and a self-contained OUT/index.html.")
+    rp2.add_argument("--out", default="report", help="report folder (default: report/)")
+    rp2.add_argument("--quick", action="store_true", help="200 episodes per row instead of 1,000")
+    rp2.add_argument("--episodes", type=_positive_int, help="episodes per row (overrides --quick)")
+    rp2.add_argument("--train", action="store_true", help="train every method first (not built yet)")
+    rp2.add_argument("--seed", type=int, default=0, help="evaluation seed (default: 0)")
+    rp2.add_argument("--batch", type=_positive_int, default=1000, help="episodes run at once (default: 1000)")
+    rp2.add_argument("--no-animation", action="store_true", help="skip the GIF")
+    rp2.add_argument("--quiet", action="store_true", help="no progress output")
+    rp2.set_defaults(func=cmd_reproduce)
+
+    rc = sub.add_parser("record", help="record episodes; draw their 3D trajectories and a top-down GIF",
+                        description="Fly N episodes of a policy (the evaluator's episodes of that seed), save "
+                                    "every step's positions to OUT/recording.npz, and draw the paper's 3D "
+                                    "trajectory figure and a top-down animation of each.")
+    rc.add_argument("--policy", default="apf", help="apf, random, hover, pretrained:NAME or a run folder")
+    rc.add_argument("--scenario", default="static", help="built-in name or YAML file (default: static)")
+    rc.add_argument("--safety", choices=["cbf", "none"], default="cbf", help="(default: cbf)")
+    rc.add_argument("--episodes", type=_positive_int, default=1, help="(default: 1)")
+    rc.add_argument("--seed", type=int, default=0)
+    rc.add_argument("--out", default="recording", help="folder (default: recording/)")
+    rc.add_argument("--no-animation", action="store_true", help="only the 3D plot")
+    rc.set_defaults(func=cmd_record)
+
     tr = sub.add_parser("train", help="train a landing policy (MAPPO or IPPO) through the safety filter",
                         description="Train in a run folder: config.json, metrics.jsonl, atomic checkpoints "
                                     "(plain arrays + JSON), policy.json. Run the same command again to resume.")
@@ -243,6 +350,22 @@ def build_parser() -> argparse.ArgumentParser:
     bf.add_argument("--json", help="also write the figures to this JSON file")
     bf.set_defaults(func=cmd_bench_filter)
 
+    bt = bsub.add_parser("train", help="end-to-end training throughput, and time to a target success rate",
+                         description="Agent-steps per second of MAPPO (rollout through the safety filter + "
+                                     "update) on each device count, same run; with --target, the wall time "
+                                     "of a fresh run to that training success rate.")
+    bt.add_argument("--scenario", default="static", help="built-in name or YAML file (default: static)")
+    bt.add_argument("--safety", choices=["cbf", "none"], default="cbf", help="(default: cbf)")
+    bt.add_argument("--worlds", type=_positive_int, default=1024, help="(default: 1024)")
+    bt.add_argument("--devices", type=_positive_int, nargs="+", default=[1, 2],
+                    help="device counts to time (default: 1 2)")
+    bt.add_argument("--seconds", type=float, default=20.0, help="timing window per device count")
+    bt.add_argument("--target", type=float, help="also train from scratch until this training success rate")
+    bt.add_argument("--max-updates", type=_positive_int, default=1500, help="give up after (default: 1500)")
+    bt.add_argument("--quiet", action="store_true", help="no progress bar")
+    bt.add_argument("--json", help="also write the figures to this JSON file")
+    bt.set_defaults(func=cmd_bench_train)
+
     scn = sub.add_parser("scenario", help="list, show or check scenarios",
                          description="list: the built-ins; show: the resolved fields as YAML; "
                                      "check: validate and test random placement.")
@@ -256,7 +379,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from safeswarm.runtime import configure_jax
 
-    configure_jax(host_devices=getattr(args, "devices", None))
+    devices = getattr(args, "devices", None)
+    configure_jax(host_devices=max(devices) if isinstance(devices, list) else devices)
     try:
         return args.func(args)
     except SafeSwarmError as err:

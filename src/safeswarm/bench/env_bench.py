@@ -3,31 +3,20 @@ crazyflow alone stepping the same drones at the same rates, in the same run."""
 
 from __future__ import annotations
 
-import time
 from dataclasses import replace
 
 import jax
 import jax.numpy as jnp
 
+from safeswarm.bench.timing import seconds_per_call
 from safeswarm.env.landing_env import LandingEnv
 from safeswarm.scenario.spec import Scenario
 from safeswarm.world.drones import make_sim
 
 
 def _rate(step, state, n_drones: int, n_worlds: int, seconds: float) -> float:
-    for _ in range(3):  # compile, and compile again if the first output's types differ
-        state = step(state)
-    jax.block_until_ready(state)
-    calls, start = 0, time.perf_counter()
-    while True:
-        state = step(state)
-        calls += 1
-        if calls % 5 == 0:
-            jax.block_until_ready(state)
-            if time.perf_counter() - start >= seconds:
-                break
-    jax.block_until_ready(state)
-    return calls * n_worlds * n_drones / (time.perf_counter() - start)
+    per_call = seconds_per_call(lambda st: (step(st),), (state,), seconds, thread=True, sync_every=5)
+    return n_worlds * n_drones / per_call
 
 
 def with_drones(sc: Scenario, n: int) -> Scenario:

@@ -8,12 +8,11 @@ in the same run, so the overhead is a ratio of two figures measured side by side
 
 from __future__ import annotations
 
-import time
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from safeswarm.bench.timing import seconds_per_call
 from safeswarm.env.landing_env import LandingEnv
 from safeswarm.policies.apf import apf_action
 from safeswarm.safety.barriers import SafetyConfig
@@ -32,18 +31,7 @@ def random_problems(rng: np.random.Generator, n: int, m: int, speed: float = 1.0
 
 
 def _time(fn, args, seconds: float, thread: bool = False) -> float:
-    """Seconds per call of fn(*args); with `thread`, each call's output is the next one's args."""
-    for _ in range(3):  # compile, and compile again if the first output's types differ
-        out = fn(*args)
-        args = out if thread else args
-    jax.block_until_ready(out)
-    calls, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        out = fn(*args)
-        args = out if thread else args
-        jax.block_until_ready(out)
-        calls += 1
-    return (time.perf_counter() - start) / calls
+    return seconds_per_call(fn, tuple(args), seconds, thread=thread)
 
 
 def bench_qp(batch: int, m: int, seconds: float, seed: int = 0) -> dict:

@@ -42,6 +42,7 @@ class StepInfo:
     final: EpisodeMetrics  # metrics of the episode that ended in each world (valid where done)
     filtered: Filtered  # (B, N) what the safety filter did to the policy's command this step
     agent_done: Array  # (B, N) the drone landed or crashed in this step (its episode ended)
+    agent_landed: Array  # (B, N) the drone landed in this step
     final_obs: Observation  # with `final_obs=True`: the observation of the state each world ended
     # in (valid where done), for bootstrapping a value at truncation, since `obs` already belongs
     # to the next episode; otherwise `obs` itself (learners need it, evaluation does not)
@@ -106,6 +107,7 @@ class LandingEnv:
     def _step(self, s: WorldState, action: Array, alpha: Array | None):
         sc = self.scenario
         flying_before = s.status == FLYING
+        rel_before = self.world.drone_pos(s) - self._target(s)
         filtered = self._filter(s, action, alpha)
         s, g = self.world.step(s, filtered.u)
         pos, vel = self.world.drone_pos(s), self.world.drone_vel(s)
@@ -113,13 +115,14 @@ class LandingEnv:
         below = (pos[..., 2] < target[..., 2]) & (s.status == FLYING)
         crashed = flying_before & (s.status == CRASHED)
         terms = reward_terms(sc.reward, pos - target, vel, g.obstacle_vec, g.obstacle_valid, below,
-                             crashed, flying_before & (s.status == LANDED), flying_before)
+                             crashed, flying_before & (s.status == LANDED), flying_before,
+                             rel_pad_before=rel_before, touchdown_error=s.touchdown_error)
         log = filter_log.update(s.log, flying_before, filtered.changed, filtered.correction, filtered.slack_event,
                                 crashed, s.step, sc.policy_hz)
         s = s.replace(log=log)
         terminated = jnp.all(s.status != FLYING, axis=-1)
         truncated = (s.step >= sc.max_steps) & ~terminated
-        return s, g, terms, terminated, truncated, filtered
+        return s, g, terms, terminated, truncated, filtered, flying_before & (s.status == LANDED)
 
     @partial(jax.jit, static_argnums=0)
     def step(self, s: WorldState, action: Array, alpha: Array | None = None
@@ -130,7 +133,7 @@ class LandingEnv:
         kind for the safety filter (BarrierNet), or None for the configured ones.
         """
         flying_before = s.status == FLYING
-        s, g, terms, terminated, truncated, filtered = self._step(s, action, alpha)
+        s, g, terms, terminated, truncated, filtered, landed = self._step(s, action, alpha)
         done = terminated | truncated
         final = episode_metrics(s, self.scenario.policy_hz, self.scenario.pads.radius)
         active = s.status == FLYING
@@ -139,7 +142,7 @@ class LandingEnv:
         g = select_worlds(done, self.world.geometry(s_next), g)
         obs = self.observe(s_next, g, jnp.where(done[:, None], s_next.status == FLYING, active))
         info = StepInfo(terms=terms, terminated=terminated, truncated=truncated, final=final, filtered=filtered,
-                        agent_done=flying_before & ~active, final_obs=obs if final_obs is None else final_obs)
+                        agent_done=flying_before & ~active, agent_landed=landed, final_obs=obs if final_obs is None else final_obs)
         return s_next, obs, terms.total(), done, info
 
     @partial(jax.jit, static_argnums=0)
@@ -147,9 +150,9 @@ class LandingEnv:
                   ) -> tuple[WorldState, Observation, Array, Array, StepInfo]:
         """One policy step without reset: a finished world stays as it ended (for evaluation)."""
         flying_before = s.status == FLYING
-        s, g, terms, terminated, truncated, filtered = self._step(s, action, alpha)
+        s, g, terms, terminated, truncated, filtered, landed = self._step(s, action, alpha)
         final = episode_metrics(s, self.scenario.policy_hz, self.scenario.pads.radius)
         obs = self.observe(s, g, s.status == FLYING)
         info = StepInfo(terms=terms, terminated=terminated, truncated=truncated, final=final, filtered=filtered,
-                        agent_done=flying_before & ~obs.active, final_obs=obs)
+                        agent_done=flying_before & ~obs.active, agent_landed=landed, final_obs=obs)
         return s, obs, terms.total(), terminated | truncated, info

@@ -30,8 +30,13 @@ def resolve(name: str, env: LandingEnv) -> Policy:
         return lambda key, obs: 0.0 * obs[..., :3]
     from pathlib import Path
 
+    if name.startswith("pretrained:"):
+        from safeswarm.policies.learned import load_policy
+        from safeswarm.policies.pretrained import folder
+
+        return load_policy(folder(name.split(":", 1)[1]), env)
     if "/" in name or Path(name).is_dir():
         from safeswarm.policies.learned import load_policy
 
         return load_policy(name, env)
-    raise SafeSwarmError(f"--policy {name!r}: unknown policy; known: {', '.join(NAMES)}, or a run folder")
+    raise SafeSwarmError(f"--policy {name!r}: unknown policy; known: {', '.join(NAMES)}, pretrained:NAME, or a run folder")

@@ -25,7 +25,9 @@ class Limits:
     half_size: tuple[float, float]
     ceiling: float
     max_speed: float
-    max_accel: float  # m/s², how fast the drone's reference velocity may slew toward a command
+    max_accel: float  # m/s² per axis the filter may plan with: the drone's reference velocity slews
+    # toward a command by at most MAX_ACCEL as a vector, so the box the filter plans in is the one
+    # inscribed in that ball (every command in it is reached within the step, as planned)
 
     @classmethod
     def of(cls, scenario) -> "Limits":
@@ -34,7 +36,7 @@ class Limits:
         sc = scenario
         return cls(dt=sc.dt, drone_radius=sc.drones.radius, drone_half_height=sc.drones.height / 2,
                    half_size=(sc.arena.size[0] / 2, sc.arena.size[1] / 2), ceiling=sc.arena.ceiling,
-                   max_speed=sc.max_speed, max_accel=MAX_ACCEL)
+                   max_speed=sc.max_speed, max_accel=MAX_ACCEL / 3 ** 0.5)
 
 
 class Sensed(NamedTuple):

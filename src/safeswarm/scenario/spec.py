@@ -242,7 +242,21 @@ class Reward:
     landing_bonus: float = 50.0
     """Once, at touchdown. The paper's reward has none; landing ends the drone's episode, so
     without it hovering at the pad would pay more than landing."""
-
+    precision_bonus: float = 50.0
+    """Once, at touchdown, times exp(-(e / precision_scale)^2) for a touchdown error e (ours): the
+    paper's r_encourage is nearly flat within eps of the pad, so it barely pulls to the centre."""
+    precision_scale: float = 0.03
+    """Metres; the touchdown error at which the precision bonus has fallen to 1/e."""
+    progress: float = 2.0
+    """Per metre the drone comes closer to its landing point along the approach funnel in a step
+    (ours; potential-based shaping, Ng et al. 1999): 3 m away, r_encourage is 100x weaker than
+    next to the pad, so without it the first landings are found by chance. 0 with the two
+    bonuses at 0 gives the paper's reward."""
+    approach_slope: float = 1.0
+    """The funnel the progress term measures distance along: the height above the landing point
+    it wants is approach_slope x the horizontal distance, capped at approach_height — from
+    above, as a pilot lands, instead of low and into the pad's side."""
+    approach_height: float = 0.8
     def validate(self, path: str) -> None:
         _positive(f"{path}.eps", self.eps)
         if self.collision_penalty > 0:
@@ -251,6 +265,12 @@ class Reward:
             _fail(f"{path}.edge_penalty", f"must be <= 0 (got {self.edge_penalty})")
         if self.gamma > 0:
             _fail(f"{path}.gamma", f"must be <= 0, it is a penalty (got {self.gamma})")
+        for f in ("landing_bonus", "precision_bonus", "progress"):
+            if getattr(self, f) < 0:
+                _fail(f"{path}.{f}", f"must be >= 0 (got {getattr(self, f)})")
+        _positive(f"{path}.precision_scale", self.precision_scale)
+        _non_negative(f"{path}.approach_slope", self.approach_slope)
+        _non_negative(f"{path}.approach_height", self.approach_height)
 
 
 @dataclass(frozen=True)

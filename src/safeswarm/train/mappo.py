@@ -26,7 +26,7 @@ from safeswarm.train.normalize import RunningStats
 
 N_GAINS = 3  # class-K gains per constraint kind, when the actor emits them
 METRICS = ("reward", "value_loss", "policy_loss", "entropy", "episodes", "success_rate", "collision_rate",
-           "intervention_rate")
+           "intervention_rate", "drone_landing_rate")
 
 
 @struct.dataclass
@@ -65,7 +65,10 @@ class MAPPO:
         self.actor = Actor(cfg.hidden, extra=N_GAINS if cfg.barriernet else 0, init_log_std=cfg.init_log_std)
         self.critic = Critic(cfg.hidden)
         self.critic_size = (env.state_size + self.n) if cfg.algo == "mappo" else env.obs_size
-        self.tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr, eps=1e-5))
+        # Actor and critic clip their gradients each on its own: under one global norm, the
+        # critic's large early errors (landing bonus, crash penalty) shrank the actor's steps too.
+        own = lambda: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr, eps=1e-5))
+        self.tx = optax.multi_transform({"actor": own(), "critic": own()}, Params(actor="actor", critic="critic"))
         self.scale = env.scenario.max_speed
 
     # -- pieces -------------------------------------------------------------------------------
@@ -88,8 +91,15 @@ class MAPPO:
 
     # -- init ---------------------------------------------------------------------------------
     def _init(self, key: Array, local: bool = False) -> RunnerState:
-        k_env, k_a, k_c, key = jax.random.split(key, 4)
+        k_env, k_a, k_c, k_off, key = jax.random.split(key, 5)
         env_state, obs = self.env.reset(self._local_key(k_env) if local else k_env)
+        # Worlds reset together would stay in step for ever (most episodes run to the time
+        # limit), and every update would see one phase of flight only — take-off, approach or
+        # hover — in turn. Each world's first episode starts its clock at a random time
+        # instead (it is truncated early, and bootstrapped); after that they stay spread out.
+        offset = jax.random.randint(self._local_key(k_off) if local else k_off, env_state.step.shape, 0,
+                                    self.env.scenario.max_steps)
+        env_state = env_state.replace(step=offset.astype(env_state.step.dtype))
         params = Params(actor=self.actor.init(k_a, jnp.zeros((1, self.env.obs_size))),
                         critic=self.critic.init(k_c, jnp.zeros((1, self.critic_size))))
         learner = Learner(params=params, opt_state=self.tx.init(params),
@@ -176,7 +186,7 @@ class MAPPO:
                        logp=gaussian_log_prob(z, mean, log_std), value=v, reward=reward,
                        terminal=info.agent_done, done=done, truncated=info.truncated, final_value=v_final,
                        success=info.final.success, collided=jnp.any(info.final.collisions, -1),
-                       intervened=info.filtered.changed & obs.active)
+                       intervened=info.filtered.changed & obs.active, landed=info.agent_landed)
             return (s, nxt), out
 
         key, k_roll, k_upd = jax.random.split(rs.key, 3)
@@ -247,6 +257,8 @@ class MAPPO:
             "success_rate": t(jnp.sum(ep_success * ended)) / n_ended,
             "collision_rate": t(jnp.sum(ep_collided * ended)) / n_ended,
             "intervention_rate": t(jnp.sum(traj["intervened"])) / flown,
+            # Of the drones whose flight ended in this rollout, the share that landed.
+            "drone_landing_rate": t(jnp.sum(traj["landed"])) / jnp.maximum(t(jnp.sum(traj["terminal"])), 1),
         }
         metrics = {k: metrics[k].astype(jnp.float32) for k in METRICS}
         learner = Learner(params=params, opt_state=opt_state, obs_stats=obs_stats, critic_stats=critic_stats)

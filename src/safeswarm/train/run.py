@@ -4,6 +4,7 @@
     OUT/metrics.jsonl      one line per update
     OUT/checkpoint.json (+ checkpoint-*.npz)  the whole runner state (learner, environments, key)
     OUT/policy.json (+ policy-*.npz)          the actor and its normaliser, for `--policy OUT`
+    OUT/tb/                TensorBoard events (`tensorboard --logdir OUT/tb`), x-axis agent-steps
 
 The same command on a folder with a checkpoint resumes from it; since the checkpoint holds the
 environments and the key too, the resumed run continues exactly as the uninterrupted one would.
@@ -11,6 +12,7 @@ environments and the key too, the resumed run continues exactly as the uninterru
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -18,6 +20,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from tensorboardX import SummaryWriter
 from tqdm import tqdm
 
 from safeswarm.env.landing_env import LandingEnv
@@ -27,7 +30,7 @@ from safeswarm.scenario import to_dict
 from safeswarm.scenario.spec import Scenario
 from safeswarm.train import checkpoint
 from safeswarm.train.config import TrainConfig
-from safeswarm.train.mappo import MAPPO
+from safeswarm.train.mappo import MAPPO, METRICS
 
 
 def _describe(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None) -> dict:
@@ -52,10 +55,11 @@ def save_policy(out: Path, algo: MAPPO, learner, sc: Scenario, cfg: TrainConfig)
 
 
 def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path, progress: bool = True,
-          stop_after: int | None = None) -> list[dict]:
+          stop_after: int | None = None, stop_when=None) -> list[dict]:
     """Run (or resume) `cfg.updates` updates in `out`; returns the metrics of every update done.
 
     `stop_after`: end this call after that many updates (the run stays resumable), for tests.
+    `stop_when(history)`: end this call, checkpointed, as soon as it returns True (benchmarks).
     """
     out.mkdir(parents=True, exist_ok=True)
     described = _describe(sc, cfg, safety)
@@ -90,7 +94,9 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
     steps_per_update = cfg.worlds * cfg.rollout * env.n_agents
     bar = tqdm(total=cfg.updates, initial=start, unit="upd", disable=not progress, desc=f"train {sc.name}")
     t0 = time.perf_counter()
-    with open(log_path, "a") as log:
+    # Events past the checkpoint were written by the interrupted process and are redone: purge them.
+    board = SummaryWriter(str(out / "tb"), purge_step=start * steps_per_update + 1)
+    with open(log_path, "a") as log, contextlib.closing(board):
         for u in range(start, end):
             rs, metrics = algo.iterate(rs)
             m = {k: float(v) for k, v in jax.device_get(metrics).items()}
@@ -98,11 +104,17 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
             history.append(m)
             log.write(json.dumps(m) + "\n")
             log.flush()
+            for k in METRICS:
+                board.add_scalar(f"train/{k}", m[k], m["agent_steps"])
             bar.set_postfix(success=f"{m['success_rate']:.0%}", collide=f"{m['collision_rate']:.0%}",
                             reward=f"{m['reward']:.3f}")
             bar.update(1)
-            if (u + 1) % cfg.checkpoint_every == 0 or u + 1 == end:
+            stop = stop_when is not None and stop_when(history)
+            if (u + 1) % cfg.checkpoint_every == 0 or u + 1 == end or stop:
+                board.flush()  # every event up to a checkpoint is on disk before it
                 checkpoint.save(out, "checkpoint", rs, {"update": u + 1, "scenario": sc.name})
                 save_policy(out, algo, rs.learner, sc, cfg)
+            if stop:
+                break
     bar.close()
     return history

@@ -28,8 +28,10 @@ from jax import Array
 from safeswarm.runtime import cache_dir
 
 LEASH = 0.05  # m: largest gap between the reference position and the drone
-MAX_ACCEL = 2.0  # m/s^2: slew limit of the reference velocity (about 12 degrees of tilt); at 3 m/s^2
-# the light cf2x_L250/P250 models (thrust-to-weight 1.5, slow rotors) lost attitude in crowds
+MAX_ACCEL = 2.0  # m/s^2: slew limit of the reference velocity's change as a vector (about 12 degrees
+# of tilt). Limited per axis instead, a command reversing in all three axes asked for 3.5 m/s^2, and
+# the light cf2x_L250/P250 models (thrust-to-weight 1.5, slow rotors), descending with little thrust
+# left to steer, flipped under a policy oscillating at about 1.5 Hz (164 of 256 in a test).
 
 
 @contextlib.contextmanager
@@ -99,8 +101,9 @@ def set_start(data, pos: Array, mass_scale: Array, ctrl_mass: float):
 def velocity_setpoint(pos: Array, ref: Array, vel_cmd: Array, dt: float) -> tuple[Array, Array]:
     """Advance the reference (..., 6: position, velocity) toward the command; build the
     16-element state setpoint with the slewing velocity and its acceleration as feed-forward."""
-    step = jnp.clip(vel_cmd - ref[..., 3:], -MAX_ACCEL * dt, MAX_ACCEL * dt)
-    vel = ref[..., 3:] + step
+    change = vel_cmd - ref[..., 3:]
+    size = jnp.linalg.norm(change, axis=-1, keepdims=True)
+    vel = ref[..., 3:] + change * jnp.minimum(1.0, MAX_ACCEL * dt / jnp.maximum(size, 1e-9))
     ref_pos = ref[..., :3] + vel * dt
     ref_pos = pos + jnp.clip(ref_pos - pos, -LEASH, LEASH)
     cmd = jnp.zeros(pos.shape[:-1] + (16,), pos.dtype)

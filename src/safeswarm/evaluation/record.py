@@ -1,0 +1,103 @@
+"""Record whole episodes: every policy step's drone, pad and pedestrian positions, drone status,
+and the episode's static obstacles — the material of the 3D trajectory plot and the animation.
+
+A recording is a plain `.npz` (arrays, no pickle) written atomically; `load_recording` checks
+it has what the pictures need.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from safeswarm.env.landing_env import LandingEnv
+from safeswarm.errors import SafeSwarmError
+from safeswarm.evaluation.runner import episode_keys
+from safeswarm.policies import Policy
+
+FIELDS = ("drone_pos", "status", "pad_pos", "ped_pos", "cyl", "box", "steps", "touchdown_error")
+
+
+@dataclass
+class Recording:
+    drone_pos: np.ndarray  # (E, T, N, 3)
+    status: np.ndarray  # (E, T, N) FLYING / LANDED / CRASHED
+    pad_pos: np.ndarray  # (E, T, N, 3)
+    ped_pos: np.ndarray  # (E, T, P, 2)
+    cyl: np.ndarray  # (E, C, 4) x, y, radius, height
+    box: np.ndarray  # (E, K, 5) x, y, half_x, half_y, height
+    steps: np.ndarray  # (E,) steps the episode lasted (frames past it repeat its end)
+    touchdown_error: np.ndarray  # (E, N) m, NaN where the drone did not land
+    meta: dict
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / float(self.meta["policy_hz"])
+
+
+def record(env: LandingEnv, policy: Policy, episodes: int, seed: int, meta: dict | None = None) -> Recording:
+    """`episodes` episodes, in the worlds of `env` side by side (episodes <= env.n_worlds), on
+    the evaluator's episode keys: recording episode i shows evaluation episode i of that seed."""
+    if episodes > env.n_worlds:
+        raise ValueError("record at most env.n_worlds episodes at once")
+    w = env.world
+    keys = episode_keys(seed, 0, env.n_worlds)
+    s, obs = env.reset_from(keys)
+    act_key = jax.random.fold_in(keys[0], 1)
+
+    @jax.jit
+    def step(s, obs, t):
+        action = policy(jax.random.fold_in(act_key, t), obs.local)
+        s, obs, _, done, _ = env.step_once(s, action)
+        return s, obs, done, (w.drone_pos(s), s.status, s.pad_pos, s.crowd.pos)
+
+    frames = [(w.drone_pos(s), s.status, s.pad_pos, s.crowd.pos)]
+    done = np.zeros(env.n_worlds, bool)
+    steps = np.full(env.n_worlds, env.scenario.max_steps)
+    for t in range(env.scenario.max_steps):
+        s, obs, d, frame = step(s, obs, t)
+        frames.append(frame)
+        d = np.asarray(d)
+        steps = np.where(d & ~done, t + 1, steps)
+        done |= d
+        if done[:episodes].all():
+            break
+    stack = lambda i: np.stack([np.asarray(f[i])[:episodes] for f in frames], axis=1)
+    sc = env.scenario
+    info = {"scenario": sc.name, "policy_hz": sc.policy_hz, "pad_radius": sc.pads.radius,
+            "arena": list(sc.arena.size), "ceiling": sc.arena.ceiling, "seed": seed,
+            "pedestrian_radius": sc.pedestrians.radius, "pedestrian_height": sc.pedestrians.height,
+            "pad_height": sc.pads.height, **(meta or {})}
+    return Recording(drone_pos=stack(0), status=stack(1), pad_pos=stack(2), ped_pos=stack(3),
+                     cyl=np.asarray(s.layout.cyl)[:episodes], box=np.asarray(s.layout.box)[:episodes],
+                     steps=steps[:episodes], touchdown_error=np.asarray(s.touchdown_error)[:episodes], meta=info)
+
+
+def save_recording(rec: Recording, path: Path) -> None:
+    arrays = {f: getattr(rec, f) for f in FIELDS}
+    arrays["meta"] = np.frombuffer(json.dumps(rec.meta).encode(), np.uint8)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
+    os.replace(tmp, path)
+
+
+def load_recording(path: Path) -> Recording:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [f for f in FIELDS + ("meta",) if f not in data.files]
+            if missing:
+                raise SafeSwarmError(f"{path}: not a SafeSwarm recording (no {', '.join(missing)})")
+            arrays = {f: data[f] for f in FIELDS}
+            meta = json.loads(data["meta"].tobytes().decode())
+    except FileNotFoundError:
+        raise SafeSwarmError(f"{path}: no such recording") from None
+    except (OSError, ValueError, zipfile.BadZipFile) as e:
+        raise SafeSwarmError(f"{path}: corrupt recording ({e})") from None
+    return Recording(**arrays, meta=meta)

@@ -1,0 +1,36 @@
+"""Policies shipped inside the package: `--policy pretrained:NAME`.
+
+Each lives in `safeswarm/pretrained/NAME/` as a run folder's policy files (policy.json and the
+arrays it names) plus `origin.json`: the exact command that trained it, the code revision, and
+the evaluation that was measured on held-out seeds.
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+from pathlib import Path
+
+from safeswarm.errors import SafeSwarmError
+
+
+def root() -> Path:
+    return Path(str(resources.files("safeswarm") / "pretrained"))
+
+
+def available() -> list[str]:
+    base = root()
+    return sorted(p.name for p in base.iterdir() if (p / "policy.json").is_file()) if base.is_dir() else []
+
+
+def folder(name: str) -> Path:
+    path = root() / name
+    if not (path / "policy.json").is_file():
+        known = ", ".join(available()) or "none installed"
+        raise SafeSwarmError(f"--policy pretrained:{name}: no such shipped policy; shipped: {known}")
+    return path
+
+
+def origin(name: str) -> dict:
+    path = folder(name) / "origin.json"
+    return json.loads(path.read_text()) if path.is_file() else {}

@@ -1,0 +1,62 @@
+"""The reproduce report: built from a tiny suite, rendered by a real headless Chromium."""
+
+import json
+import os
+import shutil
+import subprocess
+
+import pytest
+
+from safeswarm.report import suite
+
+BROWSER = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def _render(page, tmp_path) -> str:
+    """The DOM after Chromium loaded the page, plus which images it decoded (a script added to
+    a copy of the page writes them into the DOM on load)."""
+    probe = tmp_path / "probe.html"
+    script = ("<script>window.addEventListener('load', () => { document.body.dataset.decoded = "
+              "Array.from(document.images).map(i => i.complete && i.naturalWidth > 0 ? 1 : 0).join(''); });"
+              "</script></body>")
+    probe.write_text(page.read_text().replace("</body>", script))
+    out = subprocess.run([BROWSER, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+                          "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                          f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=10000",
+                          "--dump-dom", probe.as_uri()], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout
+
+
+def test_report_builds_from_a_tiny_suite_and_renders_in_chromium(tmp_path):
+    if BROWSER is None:
+        if os.environ.get("SAFESWARM_BROWSER_TESTS"):
+            pytest.fail("SAFESWARM_BROWSER_TESTS is set but no chromium is installed")
+        pytest.skip("no chromium here (CI installs it)")
+    methods = [m for m in suite.METHODS if m.key in ("apf", "apf_cbf", "safeswarm")]
+    rows = suite.evaluate_suite(4, seed=3, batch=4, progress=False, methods=methods, scenarios=("static",))
+    images = suite.figures(tmp_path, rows, seed=3, progress=False)
+    md, page = suite.write_report(tmp_path, rows, images, "safeswarm reproduce --test", 4, 3, 1.0)
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert {r["method"] for r in results["rows"]} == {"apf", "apf_cbf", "safeswarm"}
+    assert all(r["summary"]["episodes"] == 4 for r in results["rows"] if r["summary"])
+    text = md.read_text()
+    assert "| PID + potential field |" in text and "paper: success / cm / s" in text
+    dom = _render(page, tmp_path)
+    assert dom.count("<table") == 1 and dom.count("<tr>") >= 3
+    decoded = dom.split('data-decoded="', 1)[1].split('"', 1)[0]
+    assert len(decoded) == len(images) >= 1 and set(decoded) == {"1"}, decoded
+
+
+def test_significance_needs_disjoint_intervals():
+    base = suite.Method("safeswarm", "S", "x", "cbf")
+    other = suite.Method("apf", "A", "apf", "none")
+    row = lambda m, ci: suite.Row(m, "static", {"success_ci95": ci, "precision_ci95": None,
+                                                "time_ci95": None, "collision_ci95": [0, 0.1]})
+    rows = [row(base, [0.90, 0.97]), row(other, [0.80, 0.91])]
+    suite._mark_significance(rows)
+    assert rows[1].significant["success_ci95"] is False  # overlap: not significant
+    rows = [row(base, [0.90, 0.97]), row(other, [0.70, 0.85])]
+    suite._mark_significance(rows)
+    assert rows[1].significant["success_ci95"] is True
+    assert rows[1].significant["precision_ci95"] is False  # no interval: never significant
