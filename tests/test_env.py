@@ -34,7 +34,7 @@ def test_each_reward_term_equals_a_hand_computation():
     np.testing.assert_allclose(t.velocity[0], -0.05 * v2 * (alpha + 1 / (d2 + 0.1)), rtol=1e-6)
     np.testing.assert_allclose(t.edge[0], [-0.2, 0.0])
     np.testing.assert_allclose(t.penalty[0], [0.0, -7.0])
-    np.testing.assert_allclose(t.landing[0], [4.0 + 3.0 * np.exp(-0.25), 0.0], rtol=1e-6)
+    np.testing.assert_allclose(t.landing[0], [4.0 + 3.0 * np.exp(-0.5), 0.0], rtol=1e-6)
     # Progress: the same distance before and after for the first drone, 0.5 m - 0.1 m closer for the second.
     np.testing.assert_allclose(t.progress[0], [0.0, 1.5 * 0.4], atol=1e-6)
     np.testing.assert_allclose(t.total()[0], t.encourage[0] + t.velocity[0] + t.edge[0] + t.penalty[0]

@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import yaml
 
@@ -78,3 +79,28 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
     assert err.count("\n") == 1 and "pads.radius" in err
     assert main(["eval", "--policy", "nonsense", "--scenario", "single", "--episodes", "1"]) == 2
     assert "unknown policy" in capsys.readouterr().err
+    assert main(["eval", "--policy", "pretrained:nothing-like-it", "--scenario", "single", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no such shipped policy" in err
+    assert main(["record", "--scenario", "nowhere", "--out", str(tmp_path / "rec")]) == 2
+    assert "unknown name" in capsys.readouterr().err
+    assert main(["reproduce", "--train", "--out", str(tmp_path / "rep")]) == 2
+    assert "not built yet" in capsys.readouterr().err
+
+
+def test_record_writes_a_recording_and_its_pictures(tmp_path):
+    from safeswarm.evaluation.record import load_recording
+
+    out = tmp_path / "rec"
+    assert main(["record", "--policy", "apf", "--scenario", "single", "--seed", "2", "--out", str(out)]) == 0
+    rec = load_recording(out / "recording.npz")
+    steps = int(rec.steps[0])
+    assert rec.drone_pos.shape[-1] == 3 and rec.drone_pos.shape[1] == steps + 1
+    # The recording ends where the evaluator's episode 0 of that seed ends: landed, on its pad.
+    assert rec.status[0, -1, 0] == 1 and np.isfinite(rec.touchdown_error[0, 0])
+    assert np.linalg.norm(rec.drone_pos[0, -1, 0, :2] - rec.pad_pos[0, -1, 0, :2]) < 0.15
+    for name in ("trajectory-3d.png", "landing.gif"):
+        assert (out / name).stat().st_size > 10_000
+    (out / "bad.npz").write_bytes(b"nope")
+    with pytest.raises(SafeSwarmError, match="corrupt recording"):
+        load_recording(out / "bad.npz")

@@ -125,14 +125,14 @@ def test_resume_continues_exactly_as_the_uninterrupted_run(tmp_path):
 
 def test_mappo_learns_to_land_one_drone_within_minutes(tmp_path):
     """From a fresh actor to landing: success of the deterministic policy on held-out
-    evaluation episodes, before training and after ~220 updates (about 2 minutes here)."""
+    evaluation episodes, before training and after 160 updates (about 1.5 minutes here)."""
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.evaluation.runner import run_episodes
     from safeswarm.policies import resolve
     from safeswarm.safety import SafetyConfig
 
     sc = load("single")
-    cfg = TrainConfig(worlds=1024, rollout=16, updates=220, checkpoint_every=220)
+    cfg = TrainConfig(worlds=1024, rollout=16, updates=160, checkpoint_every=160)
     untrained = train(sc, replace(cfg, updates=1), SafetyConfig(), tmp_path / "before", progress=False)
     history = train(sc, cfg, SafetyConfig(), tmp_path / "run", progress=False)
     env = LandingEnv(sc, 200, SafetyConfig())

@@ -48,7 +48,7 @@ def reward_terms(spec: Reward, rel_pad: Array, vel: Array, obstacle_vec: Array, 
     landing = spec.landing_bonus * landed_now
     if touchdown_error is not None:
         error = jnp.where(landed_now, touchdown_error, 0.0)
-        landing = landing + spec.precision_bonus * landed_now * jnp.exp(-((error / spec.precision_scale) ** 2))
+        landing = landing + spec.precision_bonus * landed_now * jnp.exp(-error / spec.precision_scale)
     progress = jnp.zeros_like(d2)
     if rel_pad_before is not None:
         progress = spec.progress * (funnel_distance(spec, rel_pad_before) - funnel_distance(spec, rel_pad))

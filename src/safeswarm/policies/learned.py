@@ -16,7 +16,7 @@ from safeswarm.env.landing_env import LandingEnv
 from safeswarm.errors import SafeSwarmError
 from safeswarm.train import checkpoint
 from safeswarm.train.mappo import N_GAINS
-from safeswarm.train.networks import Actor
+from safeswarm.train.networks import ACTOR_INPUT, Actor, actor_input, actor_input_size
 from safeswarm.train.normalize import RunningStats
 
 
@@ -29,14 +29,17 @@ def load_policy(folder: str | Path, env: LandingEnv):
         raise SafeSwarmError(f"--policy {folder}: trained on observations of size {meta.get('obs_size')} "
                              f"(k_obstacles {meta.get('k_obstacles')}, k_drones {meta.get('k_drones')}); "
                              f"scenario {env.scenario.name} gives {env.obs_size}")
+    if meta.get("actor_input") != ACTOR_INPUT:
+        raise SafeSwarmError(f"--policy {folder}: its actor reads {meta.get('actor_input', 'an older input')!r}, "
+                             f"this version feeds {ACTOR_INPUT!r}; retrain it")
     actor = Actor(tuple(meta["hidden"]), extra=N_GAINS if meta["barriernet"] else 0)
-    like = {"actor": actor.init(jax.random.key(0), jnp.zeros((1, env.obs_size))),
+    like = {"actor": actor.init(jax.random.key(0), jnp.zeros((1, actor_input_size(env.obs_size)))),
             "obs_stats": RunningStats.create(env.obs_size)}
     tree, _ = checkpoint.load(folder, "policy", like)
     scale = float(meta["max_speed"])
 
     def act(key, obs):
-        mean, _, _ = actor.apply(tree["actor"], tree["obs_stats"](obs))
+        mean, _, _ = actor.apply(tree["actor"], actor_input(tree["obs_stats"], obs))
         return scale * jnp.tanh(mean)
 
     return act

@@ -243,15 +243,16 @@ class Reward:
     """Once, at touchdown. The paper's reward has none; landing ends the drone's episode, so
     without it hovering at the pad would pay more than landing."""
     precision_bonus: float = 50.0
-    """Once, at touchdown, times exp(-(e / precision_scale)^2) for a touchdown error e (ours): the
-    paper's r_encourage is nearly flat within eps of the pad, so it barely pulls to the centre."""
-    precision_scale: float = 0.03
+    """Once, at touchdown, times exp(-e / precision_scale) for a touchdown error e (ours): the
+    paper's r_encourage is nearly flat within eps of the pad, so it barely pulls to the centre.
+    Pointed at 0, so it pulls toward the centre from anywhere on the pad."""
+    precision_scale: float = 0.05
     """Metres; the touchdown error at which the precision bonus has fallen to 1/e."""
-    progress: float = 2.0
+    progress: float = 0.0
     """Per metre the drone comes closer to its landing point along the approach funnel in a step
-    (ours; potential-based shaping, Ng et al. 1999): 3 m away, r_encourage is 100x weaker than
-    next to the pad, so without it the first landings are found by chance. 0 with the two
-    bonuses at 0 gives the paper's reward."""
+    (ours; potential-based shaping, Ng et al. 1999). Off by default: at 2.0 it made MAPPO's
+    training unstable on `single` (success 52 % at update 41, then 3-10 %), against 100 % by
+    update 101 without it. 0 with the two bonuses at 0 gives the paper's reward."""
     approach_slope: float = 1.0
     """The funnel the progress term measures distance along: the height above the landing point
     it wants is approach_slope x the horizontal distance, capped at approach_height — from

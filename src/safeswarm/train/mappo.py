@@ -21,7 +21,7 @@ from safeswarm.env.landing_env import LandingEnv, Observation
 from safeswarm.safety.barriers import alpha_from_logits
 from safeswarm.train.config import TrainConfig
 from safeswarm.train.gae import gae
-from safeswarm.train.networks import Actor, Critic, entropy, gaussian_log_prob
+from safeswarm.train.networks import Actor, Critic, actor_input, actor_input_size, entropy, gaussian_log_prob
 from safeswarm.train.normalize import RunningStats
 
 N_GAINS = 3  # class-K gains per constraint kind, when the actor emits them
@@ -41,6 +41,7 @@ class Learner:
     opt_state: optax.OptState
     obs_stats: RunningStats
     critic_stats: RunningStats
+    value_stats: RunningStats  # of the returns: the critic predicts them standardised
 
 
 @struct.dataclass
@@ -81,13 +82,17 @@ class MAPPO:
 
     def act(self, params: Params, stats: RunningStats, local: Array, key: Array | None):
         """(z, action, gains) for local observations; key None: the mean action (deterministic)."""
-        mean, log_std, logits = self.actor.apply(params.actor, stats(local))
+        mean, log_std, logits = self.actor.apply(params.actor, actor_input(stats, local))
         z = mean if key is None else mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
         gains = alpha_from_logits(jnp, self.env.safety, logits) if self.cfg.barriernet else None
         return z, self.scale * jnp.tanh(z), gains, mean, log_std
 
-    def value(self, params: Params, stats: RunningStats, obs: Observation) -> Array:
-        return self.critic.apply(params.critic, stats(self.critic_input(obs)))
+    def value(self, params: Params, learner: "Learner", obs: Observation) -> Array:
+        """The value in reward units: the critic predicts returns standardised by the running
+        statistics of the returns (value normalisation, as MAPPO does), so its targets stay
+        near unit scale whatever the landing bonus and crash penalty are."""
+        v = self.critic.apply(params.critic, learner.critic_stats(self.critic_input(obs)))
+        return v * jnp.sqrt(learner.value_stats.var[0] + 1e-8) + learner.value_stats.mean[0]
 
     # -- init ---------------------------------------------------------------------------------
     def _init(self, key: Array, local: bool = False) -> RunnerState:
@@ -100,11 +105,11 @@ class MAPPO:
         offset = jax.random.randint(self._local_key(k_off) if local else k_off, env_state.step.shape, 0,
                                     self.env.scenario.max_steps)
         env_state = env_state.replace(step=offset.astype(env_state.step.dtype))
-        params = Params(actor=self.actor.init(k_a, jnp.zeros((1, self.env.obs_size))),
+        params = Params(actor=self.actor.init(k_a, jnp.zeros((1, actor_input_size(self.env.obs_size)))),
                         critic=self.critic.init(k_c, jnp.zeros((1, self.critic_size))))
         learner = Learner(params=params, opt_state=self.tx.init(params),
                           obs_stats=RunningStats.create(self.env.obs_size),
-                          critic_stats=RunningStats.create(self.critic_size))
+                          critic_stats=RunningStats.create(self.critic_size), value_stats=RunningStats.create(1))
         return RunnerState(learner=learner, env_state=env_state, obs=obs, key=key, update=jnp.array(0))
 
     # -- one iteration ------------------------------------------------------------------------
@@ -178,10 +183,10 @@ class MAPPO:
         def step(carry, key):
             s, obs = carry
             z, action, gains, mean, log_std = self.act(lr.params, lr.obs_stats, obs.local, key)
-            v = self.value(lr.params, lr.critic_stats, obs)
+            v = self.value(lr.params, lr, obs)
             s, nxt, reward, done, info = env.step(s, action, gains)
             reward = reward - cfg.correction_penalty * info.filtered.correction ** 2
-            v_final = self.value(lr.params, lr.critic_stats, info.final_obs)
+            v_final = self.value(lr.params, lr, info.final_obs)
             out = dict(local=obs.local, critic_in=self.critic_input(obs), active=obs.active, z=z,
                        logp=gaussian_log_prob(z, mean, log_std), value=v, reward=reward,
                        terminal=info.agent_done, done=done, truncated=info.truncated, final_value=v_final,
@@ -192,7 +197,7 @@ class MAPPO:
         key, k_roll, k_upd = jax.random.split(rs.key, 3)
         k_roll, k_upd = self._local_key(k_roll), self._local_key(k_upd)
         (env_state, obs), traj = jax.lax.scan(step, (rs.env_state, rs.obs), jax.random.split(k_roll, cfg.rollout))
-        last_value = self.value(lr.params, lr.critic_stats, obs)
+        last_value = self.value(lr.params, lr, obs)
         done = traj["done"][..., None]
         adv, ret = gae(traj["reward"], traj["value"], last_value, traj["terminal"], traj["truncated"][..., None] & ~traj["terminal"],
                        done, traj["final_value"], cfg.gamma, cfg.gae_lambda)
@@ -201,6 +206,7 @@ class MAPPO:
         # Normalisers move with the data, once per rollout, before the update that uses them.
         obs_stats = lr.obs_stats.update(traj["local"], mask, self._total)
         critic_stats = lr.critic_stats.update(traj["critic_in"], mask, self._total)
+        value_stats = lr.value_stats.update(ret[..., None], mask, self._total)
 
         flat = lambda x: x.reshape((-1,) + x.shape[3:]) if x.ndim >= 3 else x.reshape(-1)
         batch = {k: flat(traj[k]) for k in ("local", "critic_in", "z", "logp", "value")}
@@ -212,15 +218,16 @@ class MAPPO:
         batch["adv"] = (batch["adv"] - a_mean) / (a_std + 1e-8)
 
         def loss_fn(params, mb):
-            mean, log_std, _ = self.actor.apply(params.actor, obs_stats(mb["local"]))
+            mean, log_std, _ = self.actor.apply(params.actor, actor_input(obs_stats, mb["local"]))
             logp = gaussian_log_prob(mb["z"], mean, log_std)
             ratio = jnp.exp(logp - mb["logp"])
             surr = jnp.minimum(ratio * mb["adv"], jnp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip) * mb["adv"])
             v = self.critic.apply(params.critic, critic_stats(mb["critic_in"]))
+            target = (mb["ret"] - value_stats.mean[0]) / jnp.sqrt(value_stats.var[0] + 1e-8)
             w = mb["mask"]
             n = jnp.maximum(w.sum(), 1.0)
             pg = -jnp.sum(surr * w) / n
-            vf = jnp.sum(((v - mb["ret"]) ** 2) * w) / n
+            vf = jnp.sum(((v - target) ** 2) * w) / n
             ent = jnp.sum(entropy(log_std) * w) / n
             return pg + cfg.value_coef * vf - cfg.entropy * ent, (pg, vf, ent)
 
@@ -261,5 +268,6 @@ class MAPPO:
             "drone_landing_rate": t(jnp.sum(traj["landed"])) / jnp.maximum(t(jnp.sum(traj["terminal"])), 1),
         }
         metrics = {k: metrics[k].astype(jnp.float32) for k in METRICS}
-        learner = Learner(params=params, opt_state=opt_state, obs_stats=obs_stats, critic_stats=critic_stats)
+        learner = Learner(params=params, opt_state=opt_state, obs_stats=obs_stats, critic_stats=critic_stats,
+                          value_stats=value_stats)
         return RunnerState(learner=learner, env_state=env_state, obs=obs, key=key, update=rs.update + 1), metrics

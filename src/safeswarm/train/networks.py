@@ -17,6 +17,22 @@ import numpy as np
 from jax import Array
 
 LOG_2PI = float(np.log(2 * np.pi))
+FINE = 0.2  # m: the scale of the actor's close-up view of its pad
+ACTOR_INPUT = "normalised-obs+fine-pad-1"  # recorded with a policy; what `actor_input` computes
+
+
+def actor_input(stats, local: Array) -> Array:
+    """What the actor reads: the normalised observation, and the vector to the landing point on
+    a fine scale, tanh(d / 0.2 m). Normalised by its spread over the whole flight (metres), a
+    centimetre is a few thousandths of a unit; the close-up view makes the last centimetres as
+    visible as the first metres."""
+    from safeswarm.env.observation import ObsLayout
+
+    return jnp.concatenate([stats(local), jnp.tanh(local[..., ObsLayout.pad] / FINE)], -1)
+
+
+def actor_input_size(obs_size: int) -> int:
+    return obs_size + 3
 
 
 class MLP(nn.Module):

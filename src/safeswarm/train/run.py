@@ -31,6 +31,7 @@ from safeswarm.scenario.spec import Scenario
 from safeswarm.train import checkpoint
 from safeswarm.train.config import TrainConfig
 from safeswarm.train.mappo import MAPPO, METRICS
+from safeswarm.train.networks import ACTOR_INPUT
 
 
 def _describe(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None) -> dict:
@@ -50,7 +51,7 @@ def save_policy(out: Path, algo: MAPPO, learner, sc: Scenario, cfg: TrainConfig)
     meta = {"kind": "policy", "scenario": sc.name, "obs_size": algo.env.obs_size,
             "k_obstacles": sc.sensing.k_obstacles, "k_drones": sc.sensing.k_drones,
             "max_speed": sc.max_speed, "hidden": list(cfg.hidden), "barriernet": cfg.barriernet,
-            "algo": cfg.algo}
+            "algo": cfg.algo, "actor_input": ACTOR_INPUT}
     checkpoint.save(out, "policy", tree, meta)
 
 

@@ -1,0 +1,65 @@
+"""Ship a trained policy inside the package as `pretrained:NAME` (maintainers' tool).
+
+    python scripts/ship_policy.py RUN_DIR NAME --command "safeswarm train ..." [--episodes 1000]
+
+Copies the run's policy files and training log into src/safeswarm/pretrained/NAME/, evaluates
+the policy on held-out episodes (evaluation seed 0: a stream training never draws from) with
+the safety filter the run trained with, and writes origin.json: the command that trained it,
+the code revision, and the measured figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from safeswarm.runtime import configure_jax
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", type=Path)
+    ap.add_argument("name")
+    ap.add_argument("--command", required=True, help="the exact command that trained the run")
+    ap.add_argument("--episodes", type=int, default=1000)
+    args = ap.parse_args()
+    configure_jax()
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.evaluation.runner import run_episodes
+    from safeswarm.evaluation.summary import format_table, summarize
+    from safeswarm.policies.learned import load_policy
+    from safeswarm.policies.pretrained import root
+    from safeswarm.safety import SafetyConfig
+    from safeswarm.scenario import from_dict
+
+    config = json.loads((args.run / "config.json").read_text())
+    sc = from_dict(config["scenario"])
+    meta = json.loads((args.run / "policy.json").read_text())
+    target = root() / args.name
+    if target.exists():
+        shutil.rmtree(target)
+    target.mkdir(parents=True)
+    for f in ("policy.json", meta["arrays"], "metrics.jsonl", "config.json"):
+        shutil.copy2(args.run / f, target / f)
+    env = LandingEnv(sc, min(1000, args.episodes), SafetyConfig() if config["safety"] else None)
+    summary = summarize(run_episodes(env, load_policy(target, env), args.episodes, seed=0), 0)
+    print(format_table(summary))
+    revision = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    origin = {"name": args.name, "command": args.command, "revision": revision, "scenario": sc.name,
+              "safety": "cbf" if config["safety"] else "none",
+              "evaluation": {"command": f"safeswarm eval --policy pretrained:{args.name} --scenario {sc.name} "
+                                        f"--episodes {args.episodes} --seed 0",
+                             **{k: summary[k] for k in ("episodes", "success_rate", "success_ci95",
+                                                        "drone_success_rate", "precision_cm", "time_s",
+                                                        "collision_rate", "collisions")}}}
+    (target / "origin.json").write_text(json.dumps(origin, indent=2) + "\n")
+    print(f"shipped {target}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
