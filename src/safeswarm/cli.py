@@ -206,8 +206,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     sc = load(args.scenario)
     check_feasible(sc)
     cfg = TrainConfig(algo=args.algo, seed=args.seed)
-    overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "checkpoint_every", "devices")
-                 if getattr(args, k) is not None}
+    overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "checkpoint_every", "devices",
+                                               "init_actor") if getattr(args, k) is not None}
+    if args.init_actor and args.init_actor.startswith("pretrained:"):
+        from safeswarm.policies.pretrained import folder
+
+        overrides["init_actor"] = str(folder(args.init_actor.split(":", 1)[1]))
     cfg = replace(cfg, **overrides).validate()
     out = Path(args.out or f"runs/{sc.name}-{cfg.algo}-{args.safety}-s{cfg.seed}")
     history = train(sc, cfg, _safety(args.safety), out, progress=not args.quiet)
@@ -320,6 +324,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--devices", type=_positive_int,
                     help="XLA host devices sharing the worlds, data parallel (default: 1; 2 on a 2-core CPU "
                          "is about 1.3x faster)")
+    tr.add_argument("--init-actor", help="start the actor from this policy (run folder or pretrained:NAME): "
+                                         "a curriculum, e.g. single, then static")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=cmd_train)
 

@@ -20,7 +20,9 @@ from safeswarm.train.networks import ACTOR_INPUT, Actor, actor_input, actor_inpu
 from safeswarm.train.normalize import RunningStats
 
 
-def load_policy(folder: str | Path, env: LandingEnv):
+def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
+    """The actor parameters and observation normaliser of a policy folder, and its metadata,
+    checked against the environment it is for."""
     folder = Path(folder)
     if not folder.is_dir():
         raise SafeSwarmError(f"--policy {folder}: no such run folder (or name a built-in: apf, random, hover)")
@@ -36,6 +38,12 @@ def load_policy(folder: str | Path, env: LandingEnv):
     like = {"actor": actor.init(jax.random.key(0), jnp.zeros((1, actor_input_size(env.obs_size)))),
             "obs_stats": RunningStats.create(env.obs_size)}
     tree, _ = checkpoint.load(folder, "policy", like)
+    return tree, meta
+
+
+def load_policy(folder: str | Path, env: LandingEnv):
+    tree, meta = read_policy(folder, env)
+    actor = Actor(tuple(meta["hidden"]), extra=N_GAINS if meta["barriernet"] else 0)
     scale = float(meta["max_speed"])
 
     def act(key, obs):

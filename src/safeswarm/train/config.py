@@ -39,6 +39,10 @@ class TrainConfig:
     devices: int = 1
     """XLA host devices sharing the worlds (data parallel; 2 uses both cores of a 2-core CPU)."""
     seed: int = 0
+    init_actor: str = ""
+    """A policy folder (a run, or a shipped policy's) whose actor and observation normaliser this
+    run starts from — a curriculum: learn `single`, then start `static` from it. The critic
+    starts fresh. Empty: a fresh actor."""
 
     def validate(self) -> "TrainConfig":
         if self.algo not in ALGOS:

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from tensorboardX import SummaryWriter
 from tqdm import tqdm
@@ -55,6 +56,28 @@ def save_policy(out: Path, algo: MAPPO, learner, sc: Scenario, cfg: TrainConfig)
     checkpoint.save(out, "policy", tree, meta)
 
 
+def start_actor_from(folder: Path, learner, env: LandingEnv, cfg: TrainConfig):
+    """The learner with the actor and observation normaliser of the policy in `folder`."""
+    from safeswarm.policies.learned import read_policy
+
+    tree, meta = read_policy(folder, env)
+    if tuple(meta["hidden"]) != tuple(cfg.hidden) or bool(meta["barriernet"]) != cfg.barriernet:
+        raise SafeSwarmError(f"init_actor {folder}: its actor has hidden {meta['hidden']} and barriernet "
+                             f"{meta['barriernet']}; this run needs {list(cfg.hidden)} and {cfg.barriernet}")
+    # Inputs the policy never saw vary (e.g. obstacles, for a policy learned without any): their
+    # running variance is ~0, and normalised by it they would arrive as +-10. They start at unit
+    # scale, and the first layer starts ignoring them, so the policy flies as it did and learns
+    # to use them. The optimiser starts afresh.
+    stats = tree["obs_stats"]
+    unseen = stats.var < 1e-6
+    stats = stats.replace(mean=jnp.where(unseen, 0.0, stats.mean), var=jnp.where(unseen, 1.0, stats.var))
+    actor = jax.tree_util.tree_map(lambda x: x, tree["actor"])
+    first = actor["params"]["MLP_0"]["Dense_0"]
+    keep = jnp.concatenate([~unseen, jnp.ones(first["kernel"].shape[0] - unseen.shape[0], bool)])
+    first["kernel"] = first["kernel"] * keep[:, None]
+    return learner.replace(params=learner.params.replace(actor=actor), obs_stats=stats)
+
+
 def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path, progress: bool = True,
           stop_after: int | None = None, stop_when=None) -> list[dict]:
     """Run (or resume) `cfg.updates` updates in `out`; returns the metrics of every update done.
@@ -82,6 +105,8 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
     env = LandingEnv(sc, cfg.worlds // cfg.devices, safety, final_obs=True)
     algo = MAPPO(env, cfg, devices=cfg.devices)
     rs = algo.init(jax.random.key(cfg.seed))
+    if cfg.init_actor:
+        rs = rs.replace(learner=start_actor_from(Path(cfg.init_actor), rs.learner, env, cfg))
     log_path = out / "metrics.jsonl"
     history: list[dict] = []
     if (out / "checkpoint.json").exists():
