@@ -35,9 +35,10 @@ def main() -> int:
     from safeswarm.policies.pretrained import root
     from safeswarm.safety import SafetyConfig
     from safeswarm.scenario import from_dict
+    from safeswarm.scenario.spec import Scenario
 
     config = json.loads((args.run / "config.json").read_text())
-    sc = from_dict(config["scenario"])
+    sc = from_dict(Scenario, config["scenario"]).validate()
     meta = json.loads((args.run / "policy.json").read_text())
     target = root() / args.name
     if target.exists():
