@@ -153,3 +153,20 @@ def test_two_devices_train_and_resume_exactly(tmp_path):
     assert [[m[k] for k in keys] for m in straight] == [[m[k] for k in keys] for m in resumed]
     with pytest.raises(SafeSwarmError, match="devices: must divide worlds"):
         replace(two, worlds=15, minibatches=1).validate()
+
+
+def test_the_shipped_single_policy_loads_and_lands():
+    """`pretrained:single` from the installed package, on held-out episodes: it must do what its
+    origin.json says it did (100 % on 1,000 episodes), here on 50."""
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.evaluation.runner import run_episodes
+    from safeswarm.policies import resolve
+    from safeswarm.policies.pretrained import available, origin
+    from safeswarm.safety import SafetyConfig
+
+    assert "single" in available()
+    assert origin("single")["command"].startswith("safeswarm train --scenario single")
+    env = LandingEnv(load("single"), 50, SafetyConfig())
+    m = run_episodes(env, resolve("pretrained:single", env), 50, seed=11, progress=False)
+    assert m["success"].mean() >= 0.95 and not m["collisions"].any()
+    assert np.nanmean(m["error"][m["success"]]) < 0.03  # metres: it lands near the centre
