@@ -170,3 +170,29 @@ def test_the_shipped_single_policy_loads_and_lands():
     m = run_episodes(env, resolve("pretrained:single", env), 50, seed=11, progress=False)
     assert m["success"].mean() >= 0.95 and not m["collisions"].any()
     assert np.nanmean(m["error"][m["success"]]) < 0.03  # metres: it lands near the centre
+
+
+def test_init_actor_starts_from_another_policy_and_ignores_inputs_it_never_saw(tmp_path):
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.policies.learned import read_policy
+    from safeswarm.train.mappo import MAPPO
+    from safeswarm.train.run import start_actor_from
+
+    cfg = replace(TINY, updates=2)
+    train(load("single"), cfg, None, tmp_path / "single", progress=False)
+    sc = load("static")
+    env = LandingEnv(sc, cfg.worlds, None, final_obs=True)
+    learner = MAPPO(env, cfg).init(jax.random.key(1)).learner
+    started = start_actor_from(tmp_path / "single", learner, env, cfg)
+    source, _ = read_policy(tmp_path / "single", env)
+    unseen = np.asarray(source["obs_stats"].var) < 1e-6
+    assert unseen.any() and not unseen.all()  # one drone alone never sees obstacles or drones
+    k_new = np.asarray(started.params.actor["params"]["MLP_0"]["Dense_0"]["kernel"])
+    k_old = np.asarray(source["actor"]["params"]["MLP_0"]["Dense_0"]["kernel"])
+    n = unseen.size
+    assert np.all(k_new[:n][unseen] == 0.0)
+    np.testing.assert_array_equal(k_new[:n][~unseen], k_old[:n][~unseen])
+    np.testing.assert_array_equal(k_new[n:], k_old[n:])  # the close-up pad view is kept
+    assert np.all(np.asarray(started.obs_stats.var)[unseen] == 1.0)
+    with pytest.raises(SafeSwarmError, match="hidden"):
+        start_actor_from(tmp_path / "single", learner, env, replace(cfg, hidden=(8,)))
