@@ -35,3 +35,14 @@ def test_bad_run_folders_are_one_line_errors(tmp_path, capsys):
         read_metrics(run)
     assert main(["report", str(tmp_path / "nowhere")]) == 2
     assert "no such run folder" in capsys.readouterr().err
+
+
+def test_the_shipped_policys_training_log_draws_all_panels(tmp_path):
+    from safeswarm.policies.pretrained import folder
+    from safeswarm.report.training import PANELS
+
+    run = folder("single")
+    rows = read_metrics(run)
+    assert all(k in rows[0] for k, _ in PANELS)
+    out = training_figure(run, tmp_path / "single.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -15,7 +15,9 @@ import numpy as np
 from safeswarm.errors import SafeSwarmError
 
 PANELS = (("reward", "agent reward per step"), ("value_loss", "value loss"),
-          ("success_rate", "episode success"), ("collision_rate", "episode collision rate"))
+          ("success_rate", "episode success"), ("collision_rate", "episode collision rate"),
+          ("drone_landing_rate", "drones landed, of those whose flight ended"),
+          ("intervention_rate", "safety-filter interventions per flown step"))
 
 
 def read_metrics(run: Path) -> list[dict]:
@@ -51,9 +53,14 @@ def training_figure(run: Path, out: Path | None = None) -> Path:
 
     rows = read_metrics(run)
     x = np.array([r["agent_steps"] for r in rows], float) / 1e6
-    fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), constrained_layout=True)
+    # Logs of older runs lack the later panels' metrics: those panels are left out.
+    panels = [(k, label) for k, label in PANELS if all(k in r for r in rows)]
+    cols = 3 if len(panels) > 4 else 2
+    fig, axes = plt.subplots(2, cols, figsize=(5 * cols, 6.5), constrained_layout=True, squeeze=False)
     window = max(1, len(rows) // 25)
-    for ax, (key, label) in zip(axes.ravel(), PANELS):
+    for ax in axes.ravel()[len(panels):]:
+        ax.set_visible(False)
+    for ax, (key, label) in zip(axes.ravel(), panels):
         y = np.array([r[key] for r in rows], float)
         ax.plot(x, y, color="0.75", lw=0.8, label="per update")
         ax.plot(x, smooth(y, window), color="C0", lw=1.8, label=f"mean of {window}")
