@@ -7,7 +7,7 @@ from dataclasses import replace
 import jax.numpy as jnp
 
 from safeswarm.scenario import load
-from safeswarm.scenario.spec import Drones, Obstacles, Pads, Scenario
+from safeswarm.scenario.spec import Obstacles, Pads, Scenario
 
 
 def still(sc: Scenario) -> Scenario:

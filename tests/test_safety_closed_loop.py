@@ -6,7 +6,6 @@ editing the world state; the nominal commands are deliberately unsafe, held cons
 
 from __future__ import annotations
 
-from dataclasses import replace
 
 import jax
 import jax.numpy as jnp

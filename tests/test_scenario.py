@@ -86,6 +86,13 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
     assert "unknown name" in capsys.readouterr().err
     assert main(["reproduce", "--train", "--out", str(tmp_path / "rep")]) == 2
     assert "not built yet" in capsys.readouterr().err
+    a_file = tmp_path / "a-file"
+    a_file.write_text("mine")
+    assert main(["record", "--scenario", "single", "--out", str(a_file)]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err and a_file.read_text() == "mine"
+    run = tmp_path / "run"
+    assert main(["train", "--scenario", "single", "--init-actor", str(tmp_path / "nope"), "--out", str(run)]) == 2
+    assert "no policy.json" in capsys.readouterr().err and not run.exists()  # nothing left behind
 
 
 def test_record_writes_a_recording_and_its_pictures(tmp_path):

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
 from safeswarm.errors import SafeSwarmError
+from safeswarm.files import json_safe, write_text_atomic
 
 
 def _write_json(path: str, data: dict) -> None:
@@ -16,9 +16,21 @@ def _write_json(path: str, data: dict) -> None:
     target = Path(path)
     if target.parent and not target.parent.exists():
         raise SafeSwarmError(f"--json {path}: folder {target.parent} does not exist")
-    tmp = target.with_name(target.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
-    os.replace(tmp, target)
+    write_text_atomic(target, json.dumps(data, indent=2, allow_nan=False) + "\n")
+
+
+# Options several commands share, spelled once.
+SCENARIO_ARG = dict(default="static", help="built-in name or YAML file (default: static)")
+SAFETY_ARG = dict(choices=["cbf", "none"], default="cbf", help="(default: cbf)")
+
+
+def _out_folder(path: str) -> Path:
+    """An output folder, made if missing; a file in its place is bad input, not a traceback."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise SafeSwarmError(f"--out {path}: is a file, not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
 
 
 def _positive_int(text: str) -> int:
@@ -57,7 +69,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         result = {**summary, "scenario": sc.name, "scenario_spec": to_dict(sc), "policy": args.policy,
                   "safety": args.safety, "backend": args.backend, "seed": args.seed,
                   "versions": {"safeswarm": __version__, "crazyflow": crazyflow.__version__, "jax": jax.__version__}}
-        _write_json(args.json, _finite(result))
+        _write_json(args.json, json_safe(result))
         print(f"wrote {args.json}")
     return 0
 
@@ -72,8 +84,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     sc = load(args.scenario)
     check_feasible(sc)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _out_folder(args.out)
     env = LandingEnv(sc, args.episodes, _safety(args.safety))
     rec = record(env, resolve(args.policy, env), args.episodes, args.seed,
                  meta={"policy": args.policy, "safety": args.safety})
@@ -93,10 +104,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from safeswarm.report import suite
 
     t0 = time.perf_counter()
-    out = Path(args.out)
     if args.train:
         raise SafeSwarmError("--train: training the whole suite is not built yet; train each method with "
                              "`safeswarm train` (the shipped policies' commands are in their origin.json)")
+    out = _out_folder(args.out)
     episodes = args.episodes or (200 if args.quick else 1000)
     print(f"reproduce: {episodes} episodes per method and scenario, seed {args.seed}")
     rows = suite.evaluate_suite(episodes, args.seed, args.batch, progress=not args.quiet)
@@ -112,17 +123,6 @@ def _safety(name: str):
     from safeswarm.safety import SafetyConfig
 
     return SafetyConfig() if name == "cbf" else None
-
-
-def _finite(x):
-    """JSON has no NaN or infinity: write them as null."""
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_finite(v) for v in x]
-    if isinstance(x, float) and not (x == x and abs(x) != float("inf")):
-        return None
-    return x
 
 
 def cmd_bench_env(args: argparse.Namespace) -> int:
@@ -208,10 +208,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(algo=args.algo, seed=args.seed)
     overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "checkpoint_every", "devices",
                                                "init_actor") if getattr(args, k) is not None}
-    if args.init_actor and args.init_actor.startswith("pretrained:"):
-        from safeswarm.policies.pretrained import folder
+    if args.init_actor:
+        from safeswarm.policies.pretrained import policy_folder
 
-        overrides["init_actor"] = str(folder(args.init_actor.split(":", 1)[1]))
+        overrides["init_actor"] = str(policy_folder(args.init_actor))
     cfg = replace(cfg, **overrides).validate()
     out = Path(args.out or f"runs/{sc.name}-{cfg.algo}-{args.safety}-s{cfg.seed}")
     history = train(sc, cfg, _safety(args.safety), out, progress=not args.quiet)
@@ -267,8 +267,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("eval", help="evaluate a policy over many episodes",
                         description="Run N episodes of a policy and print success, precision, "
                                     "time and collisions with 95 %% intervals.")
-    ev.add_argument("--policy", default="apf", help="apf | random | hover | a training run folder (default: apf)")
-    ev.add_argument("--scenario", default="static", help="built-in name or YAML file (default: static)")
+    ev.add_argument("--policy", default="apf",
+                    help="apf | random | hover | pretrained:NAME | a training run folder (default: apf)")
+    ev.add_argument("--scenario", **SCENARIO_ARG)
     ev.add_argument("--episodes", type=_positive_int, default=1000, help="episodes (default: 1000)")
     ev.add_argument("--seed", type=int, default=0, help="evaluation seed (default: 0)")
     ev.add_argument("--batch", type=_positive_int, default=1000, help="episodes run at once (default: 1000)")
@@ -300,8 +301,8 @@ def build_parser() -> argparse.ArgumentParser:
                                     "every step's positions to OUT/recording.npz, and draw the paper's 3D "
                                     "trajectory figure and a top-down animation of each.")
     rc.add_argument("--policy", default="apf", help="apf, random, hover, pretrained:NAME or a run folder")
-    rc.add_argument("--scenario", default="static", help="built-in name or YAML file (default: static)")
-    rc.add_argument("--safety", choices=["cbf", "none"], default="cbf", help="(default: cbf)")
+    rc.add_argument("--scenario", **SCENARIO_ARG)
+    rc.add_argument("--safety", **SAFETY_ARG)
     rc.add_argument("--episodes", type=_positive_int, default=1, help="(default: 1)")
     rc.add_argument("--seed", type=int, default=0)
     rc.add_argument("--out", default="recording", help="folder (default: recording/)")
@@ -311,9 +312,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("train", help="train a landing policy (MAPPO or IPPO) through the safety filter",
                         description="Train in a run folder: config.json, metrics.jsonl, atomic checkpoints "
                                     "(plain arrays + JSON), policy.json. Run the same command again to resume.")
-    tr.add_argument("--scenario", default="static", help="built-in name or YAML file (default: static)")
+    tr.add_argument("--scenario", **SCENARIO_ARG)
     tr.add_argument("--algo", choices=["mappo", "ippo"], default="mappo", help="(default: mappo)")
-    tr.add_argument("--safety", choices=["cbf", "none"], default="cbf", help="(default: cbf)")
+    tr.add_argument("--safety", **SAFETY_ARG)
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--out", help="run folder (default: runs/SCENARIO-ALGO-SAFETY-sSEED)")
     tr.add_argument("--worlds", type=_positive_int, help="environments at once (default: 1024)")
@@ -323,14 +324,15 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--checkpoint-every", type=_positive_int, help="updates between checkpoints (default: 10)")
     tr.add_argument("--devices", type=_positive_int,
                     help="XLA host devices sharing the worlds, data parallel (default: 1; 2 on a 2-core CPU "
-                         "is about 1.3x faster)")
+                         "was 1.44x faster in `safeswarm bench train`)")
     tr.add_argument("--init-actor", help="start the actor from this policy (run folder or pretrained:NAME): "
                                          "a curriculum, e.g. single, then static")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=cmd_train)
 
     rp = sub.add_parser("report", help="training curves of a run folder (PNG)",
-                        description="Agent reward, value loss, success and collision rate over training.")
+                        description="Agent reward, value loss, success and collision rate, drone landing "
+                                    "rate and filter interventions over training.")
     rp.add_argument("run", help="a folder written by `safeswarm train`")
     rp.add_argument("--out", help="PNG file (default: RUN/training.png)")
     rp.set_defaults(func=cmd_report)
@@ -340,7 +342,7 @@ def build_parser() -> argparse.ArgumentParser:
     be = bsub.add_parser("env", help="environment vs raw crazyflow throughput",
                          description="Drone control-steps per second of the full environment beside "
                                      "crazyflow alone, same drones, same rates, same run.")
-    be.add_argument("--scenario", default="static", help="built-in name or YAML file (default: static)")
+    be.add_argument("--scenario", **SCENARIO_ARG)
     be.add_argument("--worlds", type=_positive_int, nargs="+", default=[1, 256, 1024, 4096])
     be.add_argument("--drones", type=_positive_int, nargs="+", default=[4, 16])
     be.add_argument("--seconds", type=float, default=3.0, help="timing window per measurement")
@@ -349,7 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
     bf = bsub.add_parser("filter", help="safety-filter QP throughput and its cost in the environment",
                          description="QPs per second of the exact CBF-QP at one batch size, and the "
                                      "environment's step time with the filter off and on, same run.")
-    bf.add_argument("--scenario", default="static", help="built-in name or YAML file (default: static)")
+    bf.add_argument("--scenario", **SCENARIO_ARG)
     bf.add_argument("--batch", type=_positive_int, default=4096, help="QPs solved at once (default: 4096)")
     bf.add_argument("--worlds", type=_positive_int, default=1024, help="worlds for the step timing (default: 1024)")
     bf.add_argument("--seconds", type=float, default=5.0, help="timing window per measurement")
@@ -360,8 +362,8 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Agent-steps per second of MAPPO (rollout through the safety filter + "
                                      "update) on each device count, same run; with --target, the wall time "
                                      "of a fresh run to that training success rate.")
-    bt.add_argument("--scenario", default="static", help="built-in name or YAML file (default: static)")
-    bt.add_argument("--safety", choices=["cbf", "none"], default="cbf", help="(default: cbf)")
+    bt.add_argument("--scenario", **SCENARIO_ARG)
+    bt.add_argument("--safety", **SAFETY_ARG)
     bt.add_argument("--worlds", type=_positive_int, default=1024, help="(default: 1024)")
     bt.add_argument("--devices", type=_positive_int, nargs="+", default=[1, 2],
                     help="device counts to time (default: 1 2)")

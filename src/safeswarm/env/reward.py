@@ -50,7 +50,7 @@ def reward_terms(spec: Reward, rel_pad: Array, vel: Array, obstacle_vec: Array, 
         error = jnp.where(landed_now, touchdown_error, 0.0)
         landing = landing + spec.precision_bonus * landed_now * jnp.exp(-error / spec.precision_scale)
     progress = jnp.zeros_like(d2)
-    if rel_pad_before is not None:
+    if rel_pad_before is not None and spec.progress != 0:  # off by default: no work on the hot path
         progress = spec.progress * (funnel_distance(spec, rel_pad_before) - funnel_distance(spec, rel_pad))
     return RewardTerms(
         encourage=encourage * f,

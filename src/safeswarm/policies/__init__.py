@@ -30,13 +30,10 @@ def resolve(name: str, env: LandingEnv) -> Policy:
         return lambda key, obs: 0.0 * obs[..., :3]
     from pathlib import Path
 
-    if name.startswith("pretrained:"):
-        from safeswarm.policies.learned import load_policy
-        from safeswarm.policies.pretrained import folder
+    from safeswarm.policies.pretrained import PREFIX, policy_folder
 
-        return load_policy(folder(name.split(":", 1)[1]), env)
-    if "/" in name or Path(name).is_dir():
+    if name.startswith(PREFIX) or "/" in name or Path(name).is_dir():
         from safeswarm.policies.learned import load_policy
 
-        return load_policy(name, env)
+        return load_policy(policy_folder(name), env)
     raise SafeSwarmError(f"--policy {name!r}: unknown policy; known: {', '.join(NAMES)}, pretrained:NAME, or a run folder")

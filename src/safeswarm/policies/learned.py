@@ -20,6 +20,10 @@ from safeswarm.train.networks import ACTOR_INPUT, Actor, actor_input, actor_inpu
 from safeswarm.train.normalize import RunningStats
 
 
+def _actor(meta: dict) -> Actor:
+    return Actor(tuple(meta["hidden"]), extra=N_GAINS if meta["barriernet"] else 0)
+
+
 def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
     """The actor parameters and observation normaliser of a policy folder, and its metadata,
     checked against the environment it is for."""
@@ -34,8 +38,7 @@ def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
     if meta.get("actor_input") != ACTOR_INPUT:
         raise SafeSwarmError(f"--policy {folder}: its actor reads {meta.get('actor_input', 'an older input')!r}, "
                              f"this version feeds {ACTOR_INPUT!r}; retrain it")
-    actor = Actor(tuple(meta["hidden"]), extra=N_GAINS if meta["barriernet"] else 0)
-    like = {"actor": actor.init(jax.random.key(0), jnp.zeros((1, actor_input_size(env.obs_size)))),
+    like = {"actor": _actor(meta).init(jax.random.key(0), jnp.zeros((1, actor_input_size(env.obs_size)))),
             "obs_stats": RunningStats.create(env.obs_size)}
     tree, _ = checkpoint.load(folder, "policy", like)
     return tree, meta
@@ -43,7 +46,7 @@ def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
 
 def load_policy(folder: str | Path, env: LandingEnv):
     tree, meta = read_policy(folder, env)
-    actor = Actor(tuple(meta["hidden"]), extra=N_GAINS if meta["barriernet"] else 0)
+    actor = _actor(meta)
     scale = float(meta["max_speed"])
 
     def act(key, obs):

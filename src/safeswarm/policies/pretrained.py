@@ -13,6 +13,8 @@ from pathlib import Path
 
 from safeswarm.errors import SafeSwarmError
 
+PREFIX = "pretrained:"
+
 
 def root() -> Path:
     return Path(str(resources.files("safeswarm") / "pretrained"))
@@ -27,8 +29,13 @@ def folder(name: str) -> Path:
     path = root() / name
     if not (path / "policy.json").is_file():
         known = ", ".join(available()) or "none installed"
-        raise SafeSwarmError(f"--policy pretrained:{name}: no such shipped policy; shipped: {known}")
+        raise SafeSwarmError(f"--policy {PREFIX}{name}: no such shipped policy; shipped: {known}")
     return path
+
+
+def policy_folder(spec: str) -> Path:
+    """The folder a policy argument names: `pretrained:NAME` (shipped) or a run folder's path."""
+    return folder(spec.split(":", 1)[1]) if spec.startswith(PREFIX) else Path(spec)
 
 
 def origin(name: str) -> dict:

@@ -12,13 +12,12 @@ from __future__ import annotations
 import base64
 import html
 import json
-import os
 import platform
 import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from safeswarm.errors import SafeSwarmError
+from safeswarm.files import json_safe, write_text_atomic
 
 SCENARIOS = ("static", "moving", "crowd")
 # The paper's Table (REFERENCE.md): 30 simulated runs each, 3 obstacles.
@@ -61,11 +60,9 @@ class Row:
 
 
 def _available(policy: str) -> bool:
-    if not policy.startswith("pretrained:"):
-        return True
-    from safeswarm.policies.pretrained import available
+    from safeswarm.policies.pretrained import PREFIX, available
 
-    return policy.split(":", 1)[1] in available()
+    return not policy.startswith(PREFIX) or policy[len(PREFIX):] in available()
 
 
 def evaluate_suite(episodes: int, seed: int, batch: int, progress: bool = True, methods=METHODS,
@@ -214,21 +211,9 @@ def write_report(out: Path, rows: list[Row], images: list[tuple[str, Path]], com
                          "policy": r.note, "summary": r.summary, "significant_vs_safeswarm": r.significant,
                          "paper": PAPER.get((r.method.key, r.scenario))} for r in rows]}
     for name, text in (("index.md", "\n".join(md) + "\n"), ("index.html", page),
-                       ("results.json", json.dumps(_finite(results), indent=2) + "\n")):
-        tmp = out / (name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, out / name)
+                       ("results.json", json.dumps(json_safe(results), indent=2) + "\n")):
+        write_text_atomic(out / name, text)
     return out / "index.md", out / "index.html"
-
-
-def _finite(x):
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if isinstance(x, float) and not (x == x and abs(x) != float("inf")):
-        return None
-    return x
 
 
 def command_line() -> str:
@@ -251,6 +236,7 @@ def figures(out: Path, rows: list[Row], seed: int, animate: bool = True, progres
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.evaluation.record import record
     from safeswarm.policies import resolve
+    from safeswarm.policies.pretrained import PREFIX, policy_folder
     from safeswarm.report.training import training_figure
     from safeswarm.report.trajectories import animate_top_down, plot_3d
     from safeswarm.safety import SafetyConfig
@@ -260,10 +246,8 @@ def figures(out: Path, rows: list[Row], seed: int, animate: bool = True, progres
     img.mkdir(parents=True, exist_ok=True)
     images: list[tuple[str, Path]] = []
     for r in rows:
-        if r.method.key == "safeswarm" and r.summary is not None and r.note.startswith("pretrained:"):
-            from safeswarm.policies.pretrained import folder
-
-            run = folder(r.note.split(":", 1)[1])
+        if r.method.key == "safeswarm" and r.summary is not None and r.note.startswith(PREFIX):
+            run = policy_folder(r.note)
             if (run / "metrics.jsonl").is_file():
                 path = training_figure(run, img / f"training-{r.scenario}.png")
                 images.append((f"Training of the shipped {r.scenario} policy: agent reward, value loss, "

@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
-import numpy as np
 
 from safeswarm.safety.barriers import PEDESTRIAN, SafetyConfig, bounds, drone_rows, solid_rows
 from safeswarm.safety.qp import solve, solve_sparse

@@ -87,11 +87,11 @@ class MAPPO:
         gains = alpha_from_logits(jnp, self.env.safety, logits) if self.cfg.barriernet else None
         return z, self.scale * jnp.tanh(z), gains, mean, log_std
 
-    def value(self, params: Params, learner: "Learner", obs: Observation) -> Array:
+    def value(self, learner: "Learner", obs: Observation) -> Array:
         """The value in reward units: the critic predicts returns standardised by the running
         statistics of the returns (value normalisation, as MAPPO does), so its targets stay
         near unit scale whatever the landing bonus and crash penalty are."""
-        v = self.critic.apply(params.critic, learner.critic_stats(self.critic_input(obs)))
+        v = self.critic.apply(learner.params.critic, learner.critic_stats(self.critic_input(obs)))
         return v * jnp.sqrt(learner.value_stats.var[0] + 1e-8) + learner.value_stats.mean[0]
 
     # -- init ---------------------------------------------------------------------------------
@@ -183,10 +183,10 @@ class MAPPO:
         def step(carry, key):
             s, obs = carry
             z, action, gains, mean, log_std = self.act(lr.params, lr.obs_stats, obs.local, key)
-            v = self.value(lr.params, lr, obs)
+            v = self.value(lr, obs)
             s, nxt, reward, done, info = env.step(s, action, gains)
             reward = reward - cfg.correction_penalty * info.filtered.correction ** 2
-            v_final = self.value(lr.params, lr, info.final_obs)
+            v_final = self.value(lr, info.final_obs)
             out = dict(local=obs.local, critic_in=self.critic_input(obs), active=obs.active, z=z,
                        logp=gaussian_log_prob(z, mean, log_std), value=v, reward=reward,
                        terminal=info.agent_done, done=done, truncated=info.truncated, final_value=v_final,
@@ -197,7 +197,7 @@ class MAPPO:
         key, k_roll, k_upd = jax.random.split(rs.key, 3)
         k_roll, k_upd = self._local_key(k_roll), self._local_key(k_upd)
         (env_state, obs), traj = jax.lax.scan(step, (rs.env_state, rs.obs), jax.random.split(k_roll, cfg.rollout))
-        last_value = self.value(lr.params, lr, obs)
+        last_value = self.value(lr, obs)
         done = traj["done"][..., None]
         adv, ret = gae(traj["reward"], traj["value"], last_value, traj["terminal"], traj["truncated"][..., None] & ~traj["terminal"],
                        done, traj["final_value"], cfg.gamma, cfg.gae_lambda)

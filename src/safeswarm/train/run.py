@@ -14,18 +14,17 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from tensorboardX import SummaryWriter
 from tqdm import tqdm
 
 from safeswarm.env.landing_env import LandingEnv
 from safeswarm.errors import SafeSwarmError
+from safeswarm.files import write_text_atomic
 from safeswarm.safety.barriers import SafetyConfig
 from safeswarm.scenario import to_dict
 from safeswarm.scenario.spec import Scenario
@@ -39,12 +38,6 @@ def _describe(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None) -> di
     from dataclasses import asdict
 
     return {"train": cfg.to_dict(), "scenario": to_dict(sc), "safety": None if safety is None else asdict(safety)}
-
-
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def save_policy(out: Path, algo: MAPPO, learner, sc: Scenario, cfg: TrainConfig) -> None:
@@ -85,6 +78,9 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
     `stop_after`: end this call after that many updates (the run stays resumable), for tests.
     `stop_when(history)`: end this call, checkpointed, as soon as it returns True (benchmarks).
     """
+    if cfg.init_actor and not (Path(cfg.init_actor) / "policy.json").is_file():
+        # Checked before the run folder is made, so a typo leaves nothing behind.
+        raise SafeSwarmError(f"init_actor {cfg.init_actor}: no policy.json there (a run folder or pretrained:NAME)")
     out.mkdir(parents=True, exist_ok=True)
     described = _describe(sc, cfg, safety)
     config_path = out / "config.json"
@@ -97,7 +93,7 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
         strip = lambda d: {**d, "train": {k: v for k, v in d["train"].items() if k != "updates"}}
         if strip(previous) != strip(json.loads(json.dumps(described))):
             raise SafeSwarmError(f"{out}: holds a run with another configuration; use a new --out")
-    _write_text(config_path, json.dumps(described, indent=2) + "\n")
+    write_text_atomic(config_path, json.dumps(described, indent=2) + "\n")
 
     if cfg.devices > len(jax.devices()):
         raise SafeSwarmError(f"devices: {cfg.devices} asked, JAX has {len(jax.devices())} "
@@ -114,7 +110,7 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
         done = int(rs.update)
         if log_path.exists():  # lines written after the checkpoint are redone
             history = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()][:done]
-        _write_text(log_path, "".join(json.dumps(h) + "\n" for h in history))
+        write_text_atomic(log_path, "".join(json.dumps(h) + "\n" for h in history))
     start = int(rs.update)
     end = cfg.updates if stop_after is None else min(cfg.updates, start + stop_after)
     steps_per_update = cfg.worlds * cfg.rollout * env.n_agents
