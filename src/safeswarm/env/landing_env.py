@@ -102,14 +102,19 @@ class LandingEnv:
         sc = self.scenario
         solids, drones = sense(self.world, s, self.world.geometry(s), sc.sensing.k_obstacles, sc.sensing.k_drones)
         return filter_velocity(jnp, self.safety, self.limits, self.world.drone_pos(s), action, solids, drones,
-                               u_ref=self.world.ref_vel(s), alpha=alpha)
+                               u_ref=self.world.ref_vel(s), alpha=alpha, pad=s.pad_pos)
 
     def _step(self, s: WorldState, action: Array, alpha: Array | None):
-        sc = self.scenario
-        flying_before = s.status == FLYING
-        rel_before = self.world.drone_pos(s) - self._target(s)
         filtered = self._filter(s, action, alpha)
-        s, g = self.world.step(s, filtered.u)
+        s_next, g = self.world.step(s, filtered.u)
+        return self.account(s, s_next, g, filtered)
+
+    def account(self, before: WorldState, s: WorldState, g: Geometry, filtered: Filtered):
+        """Reward, filter log and episode end of the step from `before` to `s` (whichever
+        engine flew it)."""
+        sc = self.scenario
+        flying_before = before.status == FLYING
+        rel_before = self.world.drone_pos(before) - self._target(before)
         pos, vel = self.world.drone_pos(s), self.world.drone_vel(s)
         target = self._target(s)
         below = (pos[..., 2] < target[..., 2]) & (s.status == FLYING)

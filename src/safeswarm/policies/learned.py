@@ -54,3 +54,32 @@ def load_policy(folder: str | Path, env: LandingEnv):
         return scale * jnp.tanh(mean)
 
     return act
+
+
+def numpy_policy(folder: str | Path, env: LandingEnv):
+    """The same policy as plain numpy: act(obs (N, obs_size)) -> (velocity (N, 3), BarrierNet
+    gain logits (N, 3) or None). For engines and ground stations that do not run JAX programs."""
+    import numpy as np
+
+    from safeswarm.env.observation import ObsLayout
+    from safeswarm.train.networks import FINE
+
+    tree, meta = read_policy(folder, env)
+    mlp = tree["actor"]["params"]["MLP_0"]
+    layers = [(np.asarray(mlp[f"Dense_{i}"]["kernel"], np.float64), np.asarray(mlp[f"Dense_{i}"]["bias"], np.float64))
+              for i in range(len(mlp))]
+    stats = tree["obs_stats"]
+    mean, std = np.asarray(stats.mean, np.float64), np.sqrt(np.asarray(stats.var, np.float64) + 1e-8)
+    scale = float(meta["max_speed"])
+    gains = bool(meta["barriernet"])
+
+    def act(obs):
+        obs = np.asarray(obs, np.float64)
+        x = np.concatenate([np.clip((obs - mean) / std, -10.0, 10.0), np.tanh(obs[..., ObsLayout.pad] / FINE)], -1)
+        for i, (w, b) in enumerate(layers):
+            x = x @ w + b
+            if i < len(layers) - 1:
+                x = np.tanh(x)
+        return scale * np.tanh(x[..., :3]), (x[..., 3:] if gains else None)
+
+    return act

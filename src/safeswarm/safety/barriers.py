@@ -22,7 +22,12 @@ Drone–drone uses the downwash-stretched ellipsoid h = ΔpᵀE⁻²Δp − 1 (E
 way, so its neighbour takes it all, with its velocity (a landed drone rides its pad).
 
 Walls, floor and ceiling are axis-aligned barriers, exactly representable as bounds on u: they
-tighten the speed box instead of adding rows (u_z ≥ −γ(z − z_min)/dt, …).
+tighten the speed box instead of adding rows (u_z ≥ −γ(z − z_min)/dt, …). Given the drone's own
+pad, the floor is landing-aware: over the pad (the whole drone within its disc) the drone may
+come down onto the pad's top, away from it its bottom keeps `approach_clearance` above the pad's
+top (and the floor margin above the floor), with a linear ramp of `approach_ramp` between, so a
+drone cannot glide at pad height into its own pad's side; z_min is taken at the drone's
+position now (the ramp's horizontal slope is not a row of the QP).
 
 γ = α·dt with α the class-K gain in 1/s, per kind of constraint; with BarrierNet the policy
 chooses α in [α_min, α_max] (`alpha_from_logits`). The margin covers the controller's tracking
@@ -63,6 +68,15 @@ class SafetyConfig:
     """m/s of slack above which a step counts as an infeasibility event."""
     change_threshold: float = 1e-3
     """m/s of correction above which the filter counts as having changed the action."""
+    approach_clearance: float = 0.1
+    """m the drone's bottom keeps above its own pad's top until it is over the pad."""
+    approach_ramp: float = 0.15
+    """m of horizontal distance over which that clearance ramps down to the pad's top."""
+    escape_gain: float = 1.0
+    """How much of a command pressing into a solid within `escape_band` of its safety radius is
+    turned along the solid's side (0: none) — the way out of the barrier's deadlock."""
+    escape_band: float = 0.15
+    """m of clearance beyond the safety radius within which a solid turns commands aside."""
 
     def validate(self, path: str = "safety") -> None:
         for f in fields(self):
@@ -134,14 +148,61 @@ def drone_rows(xp, cfg: SafetyConfig, dt: float, drone_radius: float, vec, vel, 
     return a, b, mask & ok, h
 
 
+def escape(xp, cfg: SafetyConfig, radius: float, u, vec, mask):
+    """The command u (..., 3) with the part that presses into nearby solids or drones (vec
+    (..., k, 3) closest point or other drone − drone, mask (..., k); `radius` their safety
+    radius less the margin) turned along their sides.
+
+    A barrier stops a drone that heads straight at a solid between it and its goal, and stops
+    it for good: the filter's answer is the nearest safe command, which is to stand still. Each
+    solid within `escape_band` of its safety radius adds, in proportion to how hard the command
+    presses into it and how close it is, a horizontal push along its side: counter-clockwise,
+    unless the command clearly leans (more than 30°) the other way. The filter then
+    keeps that command safe as it keeps any other. Two drones meeting head-on both turn
+    counter-clockwise, and so pass each other."""
+    if cfg.escape_gain <= 0:
+        return u
+    d_xy = vec[..., :2]
+    dist = xp.sqrt(xp.sum(d_xy * d_xy, axis=-1))
+    n = -d_xy / xp.maximum(dist, 1e-6)[..., None]  # from the solid toward the drone
+    clearance = xp.sqrt(xp.sum(vec * vec, axis=-1)) - (radius + cfg.margin)
+    near = xp.clip(1.0 - clearance / max(cfg.escape_band, 1e-6), 0.0, 1.0) * mask * (dist > 1e-6)
+    u_xy = u[..., None, :2]
+    press = xp.maximum(-xp.sum(n * u_xy, axis=-1), 0.0)
+    t = xp.stack([-n[..., 1], n[..., 0]], axis=-1)
+    # Counter-clockwise unless the command clearly leans the other way: a side chosen by the
+    # command's slight lean flipped with it from step to step, and the drone stayed put.
+    lean = xp.sqrt(xp.sum(u_xy * u_xy, axis=-1))
+    side = xp.where(xp.sum(t * u_xy, axis=-1) < -0.5 * lean, -1.0, 1.0)
+    push = xp.sum((cfg.escape_gain * near * press * side)[..., None] * t, axis=-2)
+    return xp.concatenate([u[..., :2] + push, u[..., 2:]], axis=-1)
+
+
+def floor_height(xp, cfg: SafetyConfig, pos, drone_radius: float, pad=None, pad_radius: float = 0.0):
+    """The lowest the drone's bottom may go (...,): the floor margin, or, given its own pad's top
+    centre pad (..., 3), the landing-aware floor (the pad's top over it, a clearance above it away)."""
+    floor = xp.full(pos.shape[:-1], cfg.margin, dtype=pos.dtype)
+    if pad is None:
+        return floor
+    top = pad[..., 2]
+    dist = xp.sqrt(xp.sum((pos[..., :2] - pad[..., :2]) ** 2, axis=-1))
+    away = xp.clip((dist - (pad_radius - drone_radius)) / max(cfg.approach_ramp, 1e-6), 0.0, 1.0)
+    far = xp.maximum(floor, top + cfg.approach_clearance)
+    return top + away * (far - top)
+
+
 def bounds(xp, cfg: SafetyConfig, dt: float, pos, alpha, half_size, ceiling: float, drone_half_height: float,
-           max_speed: float, u_ref=None, max_accel: float | None = None):
+           max_speed: float, u_ref=None, max_accel: float | None = None, floor=None):
     """The speed box tightened by the walls, the floor and the ceiling, and, given the reference
-    velocity and its slew limit, by what the drone can reach within the step: lo, hi (..., 3)."""
+    velocity and its slew limit, by what the drone can reach within the step: lo, hi (..., 3).
+    floor (...,): the lowest the drone's bottom may go (`floor_height`; default the floor margin)."""
     gamma = xp.minimum(alpha[..., STATIC:STATIC + 1] * dt, 1.0)
     m = cfg.margin
     low = np.array([-half_size[0] + m, -half_size[1] + m, drone_half_height + m], np.float32)
     high = np.array([half_size[0] - m, half_size[1] - m, ceiling - drone_half_height - m], np.float32)
+    if floor is not None:
+        low = xp.concatenate([xp.broadcast_to(xp.asarray(low[:2]), pos.shape[:-1] + (2,)),
+                              (floor + drone_half_height)[..., None]], axis=-1)
     kappa, own = _motion(xp, u_ref)
     # p + dt(κu + own) ≥ low + (1 − γ)(p − low)  ⇔  u ≥ (−γ(p − low)/dt − own)/κ; the same above
     lo = (-gamma * (pos - low) / dt - own) / kappa

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 
-from safeswarm.safety.barriers import PEDESTRIAN, SafetyConfig, bounds, drone_rows, solid_rows
+from safeswarm.safety.barriers import PEDESTRIAN, SafetyConfig, bounds, drone_rows, escape, floor_height, solid_rows
 from safeswarm.safety.qp import solve, solve_sparse
 
 
@@ -24,6 +24,7 @@ class Limits:
     half_size: tuple[float, float]
     ceiling: float
     max_speed: float
+    pad_radius: float
     max_accel: float  # m/s² per axis the filter may plan with: the drone's reference velocity slews
     # toward a command by at most MAX_ACCEL as a vector, so the box the filter plans in is the one
     # inscribed in that ball (every command in it is reached within the step, as planned)
@@ -35,7 +36,7 @@ class Limits:
         sc = scenario
         return cls(dt=sc.dt, drone_radius=sc.drones.radius, drone_half_height=sc.drones.height / 2,
                    half_size=(sc.arena.size[0] / 2, sc.arena.size[1] / 2), ceiling=sc.arena.ceiling,
-                   max_speed=sc.max_speed, max_accel=MAX_ACCEL / 3 ** 0.5)
+                   max_speed=sc.max_speed, pad_radius=sc.pads.radius, max_accel=MAX_ACCEL / 3 ** 0.5)
 
 
 class Sensed(NamedTuple):
@@ -57,13 +58,14 @@ class Filtered(NamedTuple):
 
 
 def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: Sensed, drones: Sensed,
-                    u_ref=None, alpha=None, differentiable: bool = False) -> Filtered:
+                    u_ref=None, alpha=None, differentiable: bool = False, pad=None) -> Filtered:
     """The command closest to `u_nominal` (..., 3) that keeps every barrier.
 
     u_ref (..., 3): the drone's reference velocity now (the command it is slewing toward
     under the acceleration limit); with it the filter plans the step's real motion and knows
     which velocities the drone can reach, so that "no safe command within reach" is flagged
-    instead of flown into. alpha (..., 3) overrides the configured class-K gains (BarrierNet).
+    instead of flown into. pad (..., 3): the drone's own pad's top centre, for the landing-aware
+    floor (without it the floor is the floor margin everywhere). alpha (..., 3) overrides the configured class-K gains (BarrierNet).
     `differentiable` solves every problem of the batch (JAX can then differentiate through it)
     instead of only those whose nominal command breaks a barrier (same answers, faster).
     """
@@ -74,21 +76,26 @@ def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: 
     da, db, dm, _ = drone_rows(xp, cfg, lim.dt, lim.drone_radius, drones.vec, drones.vel, drones.tag,
                                drones.mask, alpha, u_ref)
     lo, hi = bounds(xp, cfg, lim.dt, pos, alpha, lim.half_size, lim.ceiling, lim.drone_half_height, lim.max_speed,
-                    u_ref, lim.max_accel)
+                    u_ref, lim.max_accel, floor_height(xp, cfg, pos, lim.drone_radius, pad, lim.pad_radius))
     a = xp.concatenate([sa, da], axis=-2)
     b = xp.concatenate([sb, db], axis=-1)
     valid = xp.concatenate([sm, dm], axis=-1)
     # The nominal command is first brought within the speed limit and the step's reach, as the
     # world's slew would do anyway; everything after that is the QP's, and nothing clips its answer.
-    u_nom = xp.clip(u_nominal, -lim.max_speed, lim.max_speed)
+    u_asked = xp.clip(u_nominal, -lim.max_speed, lim.max_speed)
+    u_nom = escape(xp, cfg, lim.drone_radius, u_asked, solids.vec, solids.mask)
+    u_nom = escape(xp, cfg, 2 * lim.drone_radius, u_nom, drones.vec, drones.mask)
+    u_nom = xp.clip(u_nom, -lim.max_speed, lim.max_speed)
     if u_ref is not None:
-        u_nom = xp.clip(u_nom, u_ref - lim.max_accel * lim.dt, u_ref + lim.max_accel * lim.dt)
+        reach = lim.max_accel * lim.dt
+        u_nom = xp.clip(u_nom, u_ref - reach, u_ref + reach)
+        u_asked = xp.clip(u_asked, u_ref - reach, u_ref + reach)
     # Out of options, a drone gives up a pedestrian's barrier before an obstacle's or a drone's:
     # those it can always keep by stopping, a pedestrian may be faster than it.
     yielding = xp.concatenate([solids.tag == PEDESTRIAN, xp.zeros_like(dm)], axis=-1)
     brake = None if u_ref is None else xp.clip(xp.zeros_like(u_ref), lo, hi)
     sol = (solve if differentiable else solve_sparse)(xp, u_nom, a, b, valid, lo, hi, brake=brake,
                                                       yielding=yielding, slack_weight=cfg.slack_weight)
-    correction = xp.sqrt(xp.sum((sol.u - u_nom) ** 2, axis=-1))
+    correction = xp.sqrt(xp.sum((sol.u - u_asked) ** 2, axis=-1))  # against what the policy asked
     return Filtered(u=sol.u, changed=correction > cfg.change_threshold, correction=correction,
                     infeasible=sol.infeasible, slack=sol.slack, slack_event=sol.slack > cfg.slack_event)

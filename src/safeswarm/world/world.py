@@ -11,6 +11,7 @@ touches anything other than its own pad's top, gently, is out of the episode whe
 from __future__ import annotations
 
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -52,6 +53,17 @@ class WorldState:
     next_layout: Layout  # (B, ...) the layout each world's next episode will use
     tick: Array  # () steps since the first reset; picks the slice of next_layout to renew
     log: Array  # (B, N, L) per-episode counters kept by the environment; zeroed at every reset
+
+
+class Contacts(NamedTuple):
+    """What another physics engine reports a drone touched during a step, (B, N) each."""
+
+    drone: Array
+    obstacle: Array
+    pedestrian: Array
+    floor: Array
+    other_pad: Array
+    own_pad: Array
 
 
 @struct.dataclass
@@ -272,16 +284,47 @@ class World:
     # -- step --------------------------------------------------------------------------------
     @partial(jax.jit, static_argnums=0)
     def step(self, s: WorldState, action: Array) -> tuple[WorldState, Geometry]:
+        cmd, s = self.command(s, action)
+        sims, refs = self._move_drones(s, cmd)
+        return self.settle(s, sims, refs)
+
+    def command(self, s: WorldState, action: Array) -> tuple[Array, WorldState]:
+        """The velocity command (B, N, 3) the drones fly this step: clipped to the speed limit,
+        delayed by the action latency, zero for drones that no longer fly."""
         sc = self.scenario
-        r, hd = sc.drones.radius, sc.drones.height / 2
         cmd = jnp.clip(action, -sc.max_speed, sc.max_speed)
         if sc.sensing.action_latency:
             queue = jnp.concatenate([s.queue[:, 1:], cmd[:, None]], axis=1)
             cmd, s = s.queue[:, 0], s.replace(queue=queue)
-        flying = s.status == FLYING
-        cmd = jnp.where(flying[..., None], cmd, 0.0)
-        sims, refs = self._move_drones(s, cmd)
+        return jnp.where((s.status == FLYING)[..., None], cmd, 0.0), s
 
+    def with_drones(self, s: WorldState, pos: Array, vel: Array, quat: Array, ang_vel: Array,
+                    ref: Array) -> tuple[tuple, tuple]:
+        """The crazyflow states and references of `s` overwritten with drone states (B, N, ...)
+        flown by another engine, in scenario order: what `settle` reads after that engine's step."""
+        sims = []
+        for data, p, v, q, w in zip(s.sims, self._split(pos), self._split(vel), self._split(quat),
+                                    self._split(ang_vel)):
+            sims.append(data.replace(states=data.states.replace(pos=p, vel=v, quat=q, ang_vel=w)))
+        return tuple(sims), tuple(self._split(ref))
+
+    def refs(self, s: WorldState) -> Array:
+        """The drones' reference positions and velocities (B, N, 6), in scenario order."""
+        return self._join(list(s.refs))
+
+    def masses(self, s: WorldState) -> Array:
+        """Each drone's mass this episode (B, N) in kg."""
+        return self._join([jnp.broadcast_to(jnp.reshape(d.params.mass, d.states.pos.shape[:2] + (-1,))[..., 0],
+                                            d.states.pos.shape[:2]) for d in s.sims])
+
+    def settle(self, s: WorldState, sims: tuple, refs: tuple, contacts: "Contacts | None" = None
+               ) -> tuple[WorldState, Geometry]:
+        """Everything of a step after the drones flew it: pads and pedestrians move, contacts
+        are classified (from our analytic shapes, or as reported by another physics engine),
+        drones land or crash, and landed and crashed drones are pinned."""
+        sc = self.scenario
+        r, hd = sc.drones.radius, sc.drones.height / 2
+        flying = s.status == FLYING
         t = ((s.step + 1) / sc.policy_hz)[:, None]
         pad_pos, pad_vel = self._pads(s.layout, t)
         keys = jax.vmap(lambda k: jax.random.split(k))(s.key)
@@ -311,6 +354,9 @@ class World:
         sep = jnp.linalg.norm(geo.pairwise(pos), axis=-1) + jnp.where(own, jnp.inf, 0.0)
         hit_drone = jnp.any(sep < 2 * r, -1)
         hit_floor = pos[..., 2] - hd <= 0.0
+        if contacts is not None:
+            hit_drone, hit_obstacle, hit_ped = contacts.drone, contacts.obstacle, contacts.pedestrian
+            hit_floor, hit_other_pad, hit_own_pad = contacts.floor, contacts.other_pad, contacts.own_pad
         out = jnp.any(jnp.abs(pos[..., :2]) > self.half, -1) | (pos[..., 2] > sc.arena.ceiling)
 
         # Touch-down: bottom at the own pad's top, centre over the pad, gently.
