@@ -53,9 +53,18 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     sc = load(args.scenario)
     check_feasible(sc)
-    env = LandingEnv(sc, min(args.batch, args.episodes), _safety(args.safety))
-    policy = resolve(args.policy, env)
-    metrics = run_episodes(env, policy, args.episodes, args.seed, progress=not args.quiet)
+    if args.backend == "pybullet":
+        from safeswarm.pybullet.parallel import run_pybullet
+
+        metrics = run_pybullet(sc, args.policy, _safety(args.safety), args.episodes, args.seed, workers=args.workers,
+                               address=args.ray_address, gui=args.gui, progress=not args.quiet)
+    else:
+        if args.workers != 1 or args.ray_address or args.gui:
+            raise SafeSwarmError("--workers/--ray-address/--gui: only with --backend pybullet (the jax backend "
+                                 "batches episodes instead)")
+        env = LandingEnv(sc, min(args.batch, args.episodes), _safety(args.safety))
+        policy = resolve(args.policy, env)
+        metrics = run_episodes(env, policy, args.episodes, args.seed, progress=not args.quiet)
     summary = summarize(metrics, args.seed)
     print(f"policy {args.policy} on scenario {sc.name} (safety {args.safety}, backend {args.backend}, "
           f"seed {args.seed})")
@@ -67,7 +76,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         from safeswarm import __version__
 
         result = {**summary, "scenario": sc.name, "scenario_spec": to_dict(sc), "policy": args.policy,
-                  "safety": args.safety, "backend": args.backend, "seed": args.seed,
+                  "safety": args.safety, "backend": args.backend, "workers": args.workers, "seed": args.seed,
                   "versions": {"safeswarm": __version__, "crazyflow": crazyflow.__version__, "jax": jax.__version__}}
         _write_json(args.json, json_safe(result))
         print(f"wrote {args.json}")
@@ -85,9 +94,18 @@ def cmd_record(args: argparse.Namespace) -> int:
     sc = load(args.scenario)
     check_feasible(sc)
     out = _out_folder(args.out)
-    env = LandingEnv(sc, args.episodes, _safety(args.safety))
-    rec = record(env, resolve(args.policy, env), args.episodes, args.seed,
-                 meta={"policy": args.policy, "safety": args.safety})
+    meta = {"policy": args.policy, "safety": args.safety, "backend": args.backend}
+    if args.backend == "pybullet":
+        from safeswarm.pybullet.episodes import PybulletEpisodes, record_pybullet
+
+        runner = PybulletEpisodes(sc, args.policy, _safety(args.safety), gui=args.gui)
+        try:
+            rec = record_pybullet(runner, args.episodes, args.seed, meta)
+        finally:
+            runner.close()
+    else:
+        env = LandingEnv(sc, args.episodes, _safety(args.safety))
+        rec = record(env, resolve(args.policy, env), args.episodes, args.seed, meta=meta)
     save_recording(rec, out / "recording.npz")
     print(f"wrote {out / 'recording.npz'} ({args.episodes} episode(s), seed {args.seed})")
     for e in range(args.episodes):
@@ -275,7 +293,14 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--batch", type=_positive_int, default=1000, help="episodes run at once (default: 1000)")
     ev.add_argument("--safety", choices=["cbf", "none"], default="cbf",
                     help="the CBF safety filter between policy and drones, or none (default: cbf)")
-    ev.add_argument("--backend", choices=["jax"], default="jax", help="simulator (default: jax)")
+    ev.add_argument("--backend", choices=["jax", "pybullet"], default="jax",
+                    help="jax: the batched fast simulator; pybullet: the same episodes in PyBullet, one at a "
+                         "time (default: jax)")
+    ev.add_argument("--workers", type=_positive_int, default=1,
+                    help="pybullet: episodes in parallel on this many Ray workers (default: 1, no Ray)")
+    ev.add_argument("--ray-address", help="pybullet: join this Ray cluster (e.g. ray://host:10001 or auto) "
+                                          "instead of starting a local one")
+    ev.add_argument("--gui", action="store_true", help="pybullet: open PyBullet's viewer (needs a display)")
     ev.add_argument("--json", help="also write the results to this JSON file")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(func=cmd_eval)
@@ -307,6 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--seed", type=int, default=0)
     rc.add_argument("--out", default="recording", help="folder (default: recording/)")
     rc.add_argument("--no-animation", action="store_true", help="only the 3D plot")
+    rc.add_argument("--backend", choices=["jax", "pybullet"], default="jax", help="simulator (default: jax)")
+    rc.add_argument("--gui", action="store_true", help="pybullet: open PyBullet's viewer (needs a display)")
     rc.set_defaults(func=cmd_record)
 
     tr = sub.add_parser("train", help="train a landing policy (MAPPO or IPPO) through the safety filter",

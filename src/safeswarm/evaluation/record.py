@@ -41,6 +41,14 @@ class Recording:
         return 1.0 / float(self.meta["policy_hz"])
 
 
+def recording_meta(sc, seed: int, meta: dict | None = None) -> dict:
+    """What the pictures need to know of the scenario, with the caller's own entries."""
+    return {"scenario": sc.name, "policy_hz": sc.policy_hz, "pad_radius": sc.pads.radius,
+            "arena": list(sc.arena.size), "ceiling": sc.arena.ceiling, "seed": seed,
+            "pedestrian_radius": sc.pedestrians.radius, "pedestrian_height": sc.pedestrians.height,
+            "pad_height": sc.pads.height, **(meta or {})}
+
+
 def record(env: LandingEnv, policy: Policy, episodes: int, seed: int, meta: dict | None = None) -> Recording:
     """`episodes` episodes, in the worlds of `env` side by side (episodes <= env.n_worlds), on
     the evaluator's episode keys: recording episode i shows evaluation episode i of that seed."""
@@ -69,11 +77,7 @@ def record(env: LandingEnv, policy: Policy, episodes: int, seed: int, meta: dict
         if done[:episodes].all():
             break
     stack = lambda i: np.stack([np.asarray(f[i])[:episodes] for f in frames], axis=1)
-    sc = env.scenario
-    info = {"scenario": sc.name, "policy_hz": sc.policy_hz, "pad_radius": sc.pads.radius,
-            "arena": list(sc.arena.size), "ceiling": sc.arena.ceiling, "seed": seed,
-            "pedestrian_radius": sc.pedestrians.radius, "pedestrian_height": sc.pedestrians.height,
-            "pad_height": sc.pads.height, **(meta or {})}
+    info = recording_meta(env.scenario, seed, meta)
     return Recording(drone_pos=stack(0), status=stack(1), pad_pos=stack(2), ped_pos=stack(3),
                      cyl=np.asarray(s.layout.cyl)[:episodes], box=np.asarray(s.layout.box)[:episodes],
                      steps=steps[:episodes], touchdown_error=np.asarray(s.touchdown_error)[:episodes], meta=info)

@@ -168,3 +168,27 @@ class PybulletEpisodes:
 
         if p.isConnected(self.client):
             p.disconnect(self.client)
+
+
+def record_pybullet(runner: PybulletEpisodes, episodes: int, seed: int, meta: dict | None = None):
+    """Episodes 0 .. episodes−1 of `seed` flown in PyBullet, as an `evaluation.record.Recording`."""
+    from safeswarm.evaluation.record import Recording, recording_meta
+
+    sc = runner.sc
+    traces, metrics, layouts = [], [], []
+    for e in range(episodes):
+        trace: list = []
+        metrics.append(runner.episode(e, seed, trace))
+        traces.append(trace)
+        s, _ = runner.env.reset_from(episode_keys(seed, e, 1))
+        layouts.append((np.asarray(s.layout.cyl)[0], np.asarray(s.layout.box)[0]))
+    frames = max(len(t) for t in traces)
+
+    def stack(i):  # episodes shorter than the longest repeat their last frame
+        return np.stack([np.stack([t[min(k, len(t) - 1)][i] for k in range(frames)]) for t in traces])
+
+    return Recording(drone_pos=stack(0), status=stack(1), pad_pos=stack(2), ped_pos=stack(3),
+                     cyl=np.stack([c for c, _ in layouts]), box=np.stack([b for _, b in layouts]),
+                     steps=np.array([len(t) - 1 for t in traces]),
+                     touchdown_error=np.stack([np.where(m.landed, m.error, np.nan) for m in metrics]),
+                     meta=recording_meta(sc, seed, {"backend": "pybullet", **(meta or {})}))

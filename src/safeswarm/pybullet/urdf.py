@@ -27,6 +27,8 @@ def model_inertia(model: str) -> tuple[float, np.ndarray]:
 
 def drone_urdf(model: str, radius: float, height: float) -> str:
     mass, j = model_inertia(model)
+    j = [[float(v) for v in row] for row in j]  # plain floats: numpy's repr is not a URDF number
+    radius, height = float(radius), float(height)
     return f"""<?xml version="1.0"?>
 <!-- SafeSwarm Crazyflie, crazyflow model {model}: mass and inertia as identified for that model -->
 <robot name="safeswarm_{model}">
@@ -34,7 +36,7 @@ def drone_urdf(model: str, radius: float, height: float) -> str:
     <inertial>
       <origin xyz="0 0 0" rpy="0 0 0"/>
       <mass value="{mass!r}"/>
-      <inertia ixx="{j[0, 0]!r}" ixy="{j[0, 1]!r}" ixz="{j[0, 2]!r}" iyy="{j[1, 1]!r}" iyz="{j[1, 2]!r}" izz="{j[2, 2]!r}"/>
+      <inertia ixx="{j[0][0]!r}" ixy="{j[0][1]!r}" ixz="{j[0][2]!r}" iyy="{j[1][1]!r}" iyz="{j[1][2]!r}" izz="{j[2][2]!r}"/>
     </inertial>
     <visual>
       <origin xyz="0 0 0" rpy="0 0 0"/>
