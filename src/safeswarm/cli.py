@@ -129,9 +129,12 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     episodes = args.episodes or (200 if args.quick else 1000)
     print(f"reproduce: {episodes} episodes per method and scenario, seed {args.seed}")
     rows = suite.evaluate_suite(episodes, args.seed, args.batch, progress=not args.quiet)
+    pb_episodes = args.pybullet_episodes if args.pybullet_episodes is not None else (10 if args.quick else 200)
+    engines = (suite.evaluate_engines(pb_episodes, args.seed, args.batch, args.workers, progress=not args.quiet)
+               if pb_episodes > 0 else None)
     images = suite.figures(out, rows, args.seed, animate=not args.no_animation, progress=not args.quiet)
     md, page = suite.write_report(out, rows, images, suite.command_line(), episodes, args.seed,
-                                  time.perf_counter() - t0)
+                                  time.perf_counter() - t0, engines=engines)
     print(suite.terminal_summary(rows))
     print(f"wrote {md}, {page} and {out / 'results.json'} in {time.perf_counter() - t0:.0f} s")
     return 0
@@ -160,6 +163,33 @@ def cmd_bench_env(args: argparse.Namespace) -> int:
                   flush=True)
     if args.json:
         _write_json(args.json, {"scenario": sc.name, "rows": rows})
+    return 0
+
+
+def cmd_bench_pybullet(args: argparse.Namespace) -> int:
+    from safeswarm.bench.pybullet_bench import bench_pybullet
+    from safeswarm.scenario import load
+
+    sc = load(args.scenario)
+    print(f"scenario {sc.name}, APF through the filter, {args.episodes} PyBullet episodes per row; "
+          f"policy {sc.policy_hz} Hz, physics {sc.physics_hz} Hz ({sc.substeps} physics steps per control step)")
+    rows, same = bench_pybullet(sc, args.drones, args.workers, args.episodes, args.fast_worlds)
+    print(f"{'engine':>20} {'drones':>6} {'workers':>7} {'drone ctrl-steps/s':>19} {'swarm physics steps/s':>22}")
+    base = {}
+    for r in rows:
+        if r["engine"] == "pybullet" and r["workers"] == 1:
+            base[r["drones"]] = r["drone_steps_per_s"]
+        speedup = ""
+        if r["engine"] == "pybullet" and r["workers"] > 1 and r["drones"] in base:
+            speedup = f"  {r['drone_steps_per_s'] / base[r['drones']]:.2f}x one worker"
+        print(f"{r['engine']:>20} {r['drones']:>6} {r['workers']:>7} {r['drone_steps_per_s']:>19,.0f} "
+              f"{r['physics_steps_per_s']:>22,.0f}{speedup}", flush=True)
+    for (n, w), ok in same.items():
+        print(f"{n} drones, {w} workers: metrics {'identical to' if ok else 'DIFFERENT from'} the serial run's")
+    print("reference (REFERENCE.md): gym-pybullet-drones 2.1, 4 drones, 48 Hz control, 240 Hz physics: "
+          "~2,250 drone control-steps/s")
+    if args.json:
+        _write_json(args.json, json_safe({"rows": rows, "identical": {f"{n}x{w}": ok for (n, w), ok in same.items()}}))
     return 0
 
 
@@ -317,6 +347,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp2.add_argument("--train", action="store_true", help="train every method first (not built yet)")
     rp2.add_argument("--seed", type=int, default=0, help="evaluation seed (default: 0)")
     rp2.add_argument("--batch", type=_positive_int, default=1000, help="episodes run at once (default: 1000)")
+    rp2.add_argument("--pybullet-episodes", type=int, help="episodes of SafeSwarm in PyBullet per scenario, beside "
+                     "the fast simulator's on the same episodes (default: 200, 10 with --quick; 0: none)")
+    rp2.add_argument("--workers", type=_positive_int, default=1, help="Ray workers for the PyBullet episodes "
+                     "(default: 1, no Ray)")
     rp2.add_argument("--no-animation", action="store_true", help="skip the GIF")
     rp2.add_argument("--quiet", action="store_true", help="no progress output")
     rp2.set_defaults(func=cmd_reproduce)
@@ -384,6 +418,17 @@ def build_parser() -> argparse.ArgumentParser:
     bf.add_argument("--seconds", type=float, default=5.0, help="timing window per measurement")
     bf.add_argument("--json", help="also write the figures to this JSON file")
     bf.set_defaults(func=cmd_bench_filter)
+
+    bp = bsub.add_parser("pybullet", help="PyBullet backend throughput (1/N drones, 1/W Ray workers) beside the fast simulator",
+                         description="Drone control-steps per second of the PyBullet backend for each swarm size "
+                                     "and worker count, and of the fast simulator on the same scenario, same run.")
+    bp.add_argument("--scenario", **SCENARIO_ARG)
+    bp.add_argument("--drones", type=_positive_int, nargs="+", default=[1, 4], help="swarm sizes (default: 1 4)")
+    bp.add_argument("--workers", type=_positive_int, nargs="+", default=[1, 2], help="Ray workers (default: 1 2)")
+    bp.add_argument("--episodes", type=_positive_int, default=8, help="PyBullet episodes per row (default: 8)")
+    bp.add_argument("--fast-worlds", type=_positive_int, default=1024, help="fast-simulator batch (default: 1024)")
+    bp.add_argument("--json", help="also write the rows to this JSON file")
+    bp.set_defaults(func=cmd_bench_pybullet)
 
     bt = bsub.add_parser("train", help="end-to-end training throughput, and time to a target success rate",
                          description="Agent-steps per second of MAPPO (rollout through the safety filter + "

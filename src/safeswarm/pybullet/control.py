@@ -6,7 +6,8 @@ controllers, the power distribution to rotor speeds and crazyflow's rotor lag â€
 speeds, the first-principles model's per-rotor thrusts, the rotors' drag torque about the body's
 z axis, the propellers' gyroscopic torque and the body drag. The engine applies those forces and
 torques; it integrates the rigid body itself. Jitted over the whole swarm (one call per physics
-step): this chain in eager numpy took 0.7 ms per step for four drones, most of the engine's time.
+step, vmapped over the drones with each drone's model parameters): this chain in eager numpy
+took 0.7 ms per step for four drones, most of the engine's time.
 """
 
 from __future__ import annotations
@@ -86,29 +87,50 @@ def hover_rotor_speed(model: str, mass) -> np.ndarray:
     return (-c[1] + np.sqrt(c[1] ** 2 - 4 * c[2] * (c[0] - thrust))) / (2 * c[2])
 
 
-def _chain(p: dict, freq: int, cs: ControlState, pos, quat, vel, ang_vel_body, setpoint):
+def _chain(p: dict, cs: ControlState, pos, quat, vel, ang_vel_body, setpoint, freq: int):
+    """One drone's onboard chain for one physics step (vmapped over the swarm, parameters per drone)."""
     from crazyflow.control.mellinger.control import _attitude2force_torque, force_torque2rotor_vel, state2attitude
 
     rpyt, pos_err_i = state2attitude(pos, quat, vel, setpoint, cs.pos_err_i, ctrl_freq=freq, **p["state"])
-    rate_des = setpoint[..., 13:16]
-    force, torque, r_int = _attitude2force_torque(quat, ang_vel_body, rpyt[..., :3], rate_des, rpyt[..., 3],
+    rate_des = setpoint[13:16]
+    force, torque, r_int = _attitude2force_torque(quat, ang_vel_body, rpyt[:3], rate_des, rpyt[3],
                                                   cs.prev_ang_vel, rate_des, cs.r_int_error, freq, **p["att"])
-    cmd = jnp.clip(force_torque2rotor_vel(jnp.reshape(force, (-1, 1)), torque, **p["ft"]), *p["rpm"])
+    cmd = jnp.clip(force_torque2rotor_vel(jnp.reshape(force, (1,)), torque, **p["ft"]), p["rpm"][0], p["rpm"][1])
     d = p["dyn"]
     w = cs.rotor_vel  # this step's forces from the rotor speeds now (explicit Euler, as crazyflow)
-    k, c = jnp.reshape(d["rpm2thrust"], (-1, 3)), jnp.reshape(d["rpm2torque"], (-1, 3))
-    rotor_force = k[..., 0] + k[..., 1] * w + k[..., 2] * w ** 2
-    rotor_torque = c[..., 0] + c[..., 1] * w + c[..., 2] * w ** 2
-    a = jnp.reshape(d["rotor_dyn_coef"], (-1, 4))
-    w_dot = jnp.where(cmd > w, a[..., 0] * (cmd - w) + a[..., 1] * (cmd ** 2 - w ** 2),
-                      a[..., 2] * (cmd - w) + a[..., 3] * (cmd ** 2 - w ** 2))
+    k, c, a = d["rpm2thrust"], d["rpm2torque"], d["rotor_dyn_coef"]
+    rotor_force = k[0] + k[1] * w + k[2] * w ** 2
+    rotor_torque = c[0] + c[1] * w + c[2] * w ** 2
+    w_dot = jnp.where(cmd > w, a[0] * (cmd - w) + a[1] * (cmd ** 2 - w ** 2), a[2] * (cmd - w) + a[3] * (cmd ** 2 - w ** 2))
     mix = d["mixing_matrix"]
-    spin = mix[-1] * jnp.ravel(d["prop_inertia"])
-    h = jnp.sum(spin * w * RPM_TO_RAD, -1)
-    h_dot = jnp.sum(spin * w_dot * RPM_TO_RAD, -1)
-    torque_body = jnp.stack([ang_vel_body[:, 1] * h, -ang_vel_body[:, 0] * h, rotor_torque @ mix[-1] + h_dot], -1)
+    spin = mix[-1] * d["prop_inertia"]
+    h = jnp.sum(spin * w * RPM_TO_RAD)
+    h_dot = jnp.sum(spin * w_dot * RPM_TO_RAD)
+    torque_body = jnp.stack([ang_vel_body[1] * h, -ang_vel_body[0] * h, jnp.dot(rotor_torque, mix[-1]) + h_dot])
     new = cs.replace(pos_err_i=pos_err_i, r_int_error=r_int, prev_ang_vel=ang_vel_body, rotor_vel=w + w_dot / freq)
     return new, rotor_force, torque_body
+
+
+def _per_drone(models: list[str], dynamics: str, freq: int) -> dict:
+    """Every parameter of the chain stacked over the swarm's drones (N, ...), so one vmapped
+    computation serves a swarm of mixed models."""
+    per_model = {m: _group_params(m, trimmed_controller_mass(m, dynamics, freq)) for m in dict.fromkeys(models)}
+    flat = lambda m: {**{f"state.{k}": v for k, v in per_model[m]["state"].items()},  # noqa: E731
+                      **{f"att.{k}": v for k, v in per_model[m]["att"].items()},
+                      **{f"ft.{k}": v for k, v in per_model[m]["ft"].items()},
+                      **{f"dyn.{k}": v for k, v in per_model[m]["dyn"].items()},
+                      "rpm": jnp.asarray(per_model[m]["rpm"])}
+    stacked = {k: jnp.stack([jnp.asarray(flat(m)[k], jnp.float32) for m in models]) for k in flat(models[0])}
+    out: dict = {"state": {}, "att": {}, "ft": {}, "dyn": {}}
+    for key, v in stacked.items():
+        if key == "rpm":
+            out["rpm"] = v
+        else:
+            part, name = key.split(".", 1)
+            if part == "dyn" and name in ("rpm2thrust", "rpm2torque", "rotor_dyn_coef", "prop_inertia", "L"):
+                v = jnp.reshape(v, (len(models), -1))
+            out[part][name] = v
+    return out
 
 
 class SwarmControl:
@@ -122,14 +144,9 @@ class SwarmControl:
                                  f"got {dynamics!r}")
         self.models = list(models)
         self.freq = freq
-        self.groups = []
-        for model in dict.fromkeys(models):
-            index = np.array([i for i, m in enumerate(models) if m == model])
-            self.groups.append((index, _group_params(model, trimmed_controller_mass(model, dynamics, freq))))
-        self._order = np.argsort(np.concatenate([g[0] for g in self.groups]))
+        self.params = _per_drone(self.models, dynamics, freq)
         self.rotor_pos = np.stack([rotor_positions(m) for m in models])  # (N, 4, 3)
-        self._drag = {m: np.asarray(_group_params(m, 0.0)["dyn"]["drag_matrix"]) for m in dict.fromkeys(models)}
-        self.drag = jnp.asarray(np.stack([self._drag[m] for m in models]))  # (N, 3, 3)
+        self.drag = self.params["dyn"]["drag_matrix"]  # (N, 3, 3)
 
     def initial(self, pos: np.ndarray, masses: np.ndarray) -> ControlState:
         """At rest at pos (N, 3), rotors at hover speed for each drone's mass (N,)."""
@@ -148,15 +165,8 @@ class SwarmControl:
         rot = Rotation.from_quat(quat)
         ang_vel_body = rot.inv().apply(jnp.asarray(ang_vel_world, jnp.float32))
         ref, setpoint = velocity_setpoint(pos, cs.ref, jnp.asarray(cmd_vel, jnp.float32), 1.0 / self.freq)
-        parts = []
-        for index, p in self.groups:
-            sub = jax.tree.map(lambda x: x[index], cs)
-            parts.append(_chain(p, self.freq, sub, pos[index], quat[index], vel[index], ang_vel_body[index],
-                                setpoint[index]))
-        join = lambda xs: jnp.concatenate(xs, 0)[self._order]  # noqa: E731
-        new = jax.tree.map(lambda *xs: join(list(xs)), *[q[0] for q in parts])
-        rotor_force = join([q[1] for q in parts])
-        torque_body = join([q[2] for q in parts])
+        chain = jax.vmap(partial(_chain, freq=self.freq))
+        new, rotor_force, torque_body = chain(self.params, cs, pos, quat, vel, ang_vel_body, setpoint)
         drag_body = (self.drag @ rot.inv().apply(vel)[..., None])[..., 0]
         packed = jnp.concatenate([rotor_force, rot.apply(torque_body), rot.apply(drag_body)], -1)
         return new.replace(ref=ref), packed

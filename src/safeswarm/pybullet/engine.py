@@ -121,9 +121,10 @@ class Scene:
             p.resetBasePositionAndOrientation(self.drones[i], pos[i].tolist(), (0, 0, 0, 1), physicsClientId=c)
             p.resetBaseVelocity(self.drones[i], vel[i].tolist(), (0, 0, 0), physicsClientId=c)
 
-    def fly(self, flying: np.ndarray, rotor_pos: np.ndarray, wrench) -> Touched:
-        """Apply each flying drone's rotor thrusts at its rotors, its torque and drag; step the
-        physics once; report what each flying drone touched (PyBullet's contact points)."""
+    def fly(self, flying: np.ndarray, rotor_pos: np.ndarray, wrench, pos: np.ndarray) -> Touched:
+        """Apply each flying drone's rotor thrusts at its rotors, its torque and drag (the drones
+        at `pos`, world frame); step the physics once; report what each flying drone touched
+        (PyBullet's contact points)."""
         p, c = self.p, self.c
         force = np.asarray(wrench.rotor_force, np.float64)
         torque = np.asarray(wrench.torque_world, np.float64)
@@ -135,8 +136,7 @@ class Scene:
                                      physicsClientId=c)
             # World frame for the centre's force and the torque: PyBullet's LINK_FRAME torque on a
             # base is not reliably in the body frame across versions.
-            com = p.getBasePositionAndOrientation(b, physicsClientId=c)[0]
-            p.applyExternalForce(b, -1, drag[i].tolist(), com, p.WORLD_FRAME, physicsClientId=c)
+            p.applyExternalForce(b, -1, drag[i].tolist(), pos[i].tolist(), p.WORLD_FRAME, physicsClientId=c)
             p.applyExternalTorque(b, -1, torque[i].tolist(), p.WORLD_FRAME, physicsClientId=c)
         p.stepSimulation(physicsClientId=c)
         return self.contacts(flying)

@@ -95,7 +95,7 @@ class PybulletEpisodes:
         filtered = Filtered(u=zero, changed=jnp.asarray(changed)[None], correction=f32(correction),
                             infeasible=zero > 0, slack=zero, slack_event=jnp.asarray(slack_event)[None])
         s, g, _, terminated, truncated, _, _ = self.env.account(before, s, g, filtered)
-        return s, (terminated | truncated)[0], w.drone_pos(s)[0], w.drone_vel(s)[0], s.status[0]
+        return s, (terminated | truncated)[0], w.drone_vel(s)[0], self._perceive(s)
 
     def _filter(self, u, alpha, solids, drones, pos, u_ref, pad):
         n = u.shape[0]
@@ -132,22 +132,28 @@ class PybulletEpisodes:
             obs, solids, drones, pos, u_ref, pad_pos, pad_vel, crowd_pos, crowd_vel, status = perceived
             u, alpha = self.policy(rng, np.asarray(obs))
             u, changed, correction, slack_event = self._filter(u, alpha, solids, drones, pos, u_ref, pad_pos)
-            cmd, s1 = self._begin(s, np.asarray(u))
-            cmd = np.asarray(cmd)
             flying = np.asarray(status) == FLYING
+            if sc.sensing.action_latency:
+                cmd, s1 = self._begin(s, np.asarray(u))
+                cmd = np.asarray(cmd)
+            else:  # `World.command` without a queue, here instead of a call into JAX
+                cmd, s1 = np.where(flying[:, None], np.clip(u, -sc.max_speed, sc.max_speed), 0.0), s
             touched = Touched.none(w.n)
+            moving = bool(np.any(pad_vel)) or len(crowd_pos) > 0
             for k in range(sc.substeps):
-                tau = k * sub_dt
-                scene.place(np.asarray(pad_pos) + tau * np.asarray(pad_vel), np.asarray(crowd_pos) + tau * np.asarray(crowd_vel))
+                if moving and k:  # pads and pedestrians along their motion within the step
+                    scene.place(pad_pos + k * sub_dt * pad_vel, crowd_pos + k * sub_dt * crowd_vel)
                 state = scene.state()
                 cs, wrench = self.control.step(cs, *state, cmd)
-                touched = touched | scene.fly(flying, rotor_pos, Wrench.unpack(wrench))
+                touched = touched | scene.fly(flying, rotor_pos, Wrench.unpack(wrench), state[0])
             state = scene.state()
-            s, done, frozen_pos, frozen_vel, new_status = self._finish(
-                s, s1, *state, np.asarray(cs.ref), tuple(touched), changed, correction, slack_event)
-            new_status = np.asarray(new_status)
-            scene.hold(new_status != FLYING, np.asarray(frozen_pos), np.asarray(frozen_vel))
-            perceived = jax.device_get(self._perceive(s))
+            s, done, frozen_vel, perceived = self._finish(
+                s, s1, *state, cs.ref, tuple(touched), changed, correction, slack_event)
+            done, frozen_vel, perceived = jax.device_get((done, frozen_vel, perceived))
+            new_status = perceived[9]
+            scene.hold(new_status != FLYING, perceived[3], frozen_vel)
+            if moving:
+                scene.place(perceived[5], perceived[7])
             if trace is not None:
                 trace.append((perceived[3], new_status, perceived[5], perceived[7]))
             if bool(done):

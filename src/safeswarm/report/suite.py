@@ -94,6 +94,59 @@ def evaluate_suite(episodes: int, seed: int, batch: int, progress: bool = True, 
     return rows
 
 
+ENGINE_SCENARIOS = ("static", "moving")
+
+
+def evaluate_engines(episodes: int, seed: int, batch: int, workers: int = 1, progress: bool = True,
+                     scenarios=ENGINE_SCENARIOS) -> list[dict]:
+    """SafeSwarm's shipped policy on the same first `episodes` held-out episodes in the fast
+    simulator and in PyBullet: one entry per scenario and engine."""
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.evaluation.runner import run_episodes
+    from safeswarm.evaluation.summary import summarize
+    from safeswarm.policies import resolve
+    from safeswarm.pybullet.parallel import run_pybullet
+    from safeswarm.safety import SafetyConfig
+    from safeswarm.scenario import load
+
+    out = []
+    for name in scenarios:
+        policy = f"pretrained:{name}"
+        if not _available(policy):
+            out.append({"scenario": name, "engine": "–", "policy": policy, "summary": None,
+                        "note": f"not shipped ({policy})"})
+            continue
+        sc = load(name)
+        env = LandingEnv(sc, min(batch, episodes), SafetyConfig())
+        if progress:
+            print(f"  {name:<7} SafeSwarm, fast simulator and PyBullet ({episodes} episodes) ...", flush=True)
+        fast = summarize(run_episodes(env, resolve(policy, env), episodes, seed, progress=progress), seed)
+        bullet = summarize(run_pybullet(sc, policy, SafetyConfig(), episodes, seed, workers=workers,
+                                        progress=progress), seed)
+        out.append({"scenario": name, "engine": "fast simulator (JAX, crazyflow)", "policy": policy, "summary": fast})
+        out.append({"scenario": name, "engine": "PyBullet", "policy": policy, "summary": bullet,
+                    "workers": workers})
+    return out
+
+
+ENGINE_HEAD = ("scenario", "engine", "episode success %", "drone success %", "precision cm", "landing time s",
+               "collision %", "drone–drone", "drone–obstacle")
+
+
+def engine_rows(engines: list[dict]) -> list[list[str]]:
+    body = []
+    for e in engines:
+        s = e["summary"]
+        if s is None:
+            body.append([e["scenario"], e["note"]] + [""] * (len(ENGINE_HEAD) - 2))
+            continue
+        c = s["collisions"]
+        body.append([e["scenario"], e["engine"], _pct(s, "success_rate"), _pct(s, "drone_success_rate"),
+                     _mean(s, "precision_cm", "precision_ci95"), _mean(s, "time_s", "time_ci95"),
+                     _pct(s, "collision_rate"), str(c["drone_drone"]), str(c["drone_obstacle"])])
+    return body
+
+
 def _disjoint(a, b) -> bool:
     return a is not None and b is not None and (a[1] < b[0] or b[1] < a[0])
 
@@ -176,7 +229,7 @@ def versions() -> dict:
 
 
 def write_report(out: Path, rows: list[Row], images: list[tuple[str, Path]], command: str, episodes: int,
-                 seed: int, wall_s: float) -> tuple[Path, Path]:
+                 seed: int, wall_s: float, engines: list[dict] | None = None) -> tuple[Path, Path]:
     """index.md, index.html (images embedded, nothing fetched), results.json; atomically each."""
     out.mkdir(parents=True, exist_ok=True)
     info = versions()
@@ -193,6 +246,15 @@ def write_report(out: Path, rows: list[Row], images: list[tuple[str, Path]], com
         body = table_rows(rows, name)
         md += [f"## {name}", "", _md_table(HEAD, body), ""]
         body_html.append(f"<h2>{html.escape(name)}</h2>" + _html_table(HEAD, body))
+    if engines:
+        n = next((e["summary"]["episodes"] for e in engines if e["summary"]), 0)
+        text = (f"The shipped SafeSwarm policy on the same first {n} held-out episodes in both engines: "
+                f"PyBullet integrates the drones as rigid bodies under the same onboard controller's rotor "
+                f"forces and reports contacts from its own collision detection.")
+        body = engine_rows(engines)
+        md += ["## Two engines: fast simulator and PyBullet", "", text, "", _md_table(ENGINE_HEAD, body), ""]
+        body_html.append("<h2>Two engines: fast simulator and PyBullet</h2>"
+                         f"<p>{html.escape(text)}</p>" + _html_table(ENGINE_HEAD, body))
     if images:
         md += ["## Figures", ""]
         body_html.append("<h2>Figures</h2>")
@@ -209,7 +271,8 @@ def write_report(out: Path, rows: list[Row], images: list[tuple[str, Path]], com
     results = {"command": command, "episodes": episodes, "seed": seed, "versions": info, "wall_s": wall_s,
                "rows": [{"method": r.method.key, "label": r.method.label, "scenario": r.scenario,
                          "policy": r.note, "summary": r.summary, "significant_vs_safeswarm": r.significant,
-                         "paper": PAPER.get((r.method.key, r.scenario))} for r in rows]}
+                         "paper": PAPER.get((r.method.key, r.scenario))} for r in rows],
+               "engines": engines or []}
     for name, text in (("index.md", "\n".join(md) + "\n"), ("index.html", page),
                        ("results.json", json.dumps(json_safe(results), indent=2) + "\n")):
         write_text_atomic(out / name, text)

@@ -23,7 +23,7 @@ way, so its neighbour takes it all, with its velocity (a landed drone rides its 
 
 Walls, floor and ceiling are axis-aligned barriers, exactly representable as bounds on u: they
 tighten the speed box instead of adding rows (u_z ≥ −γ(z − z_min)/dt, …). Given the drone's own
-pad, the floor is landing-aware: over the pad (the whole drone within its disc) the drone may
+pad, the floor is landing-aware: over the pad (its centre a little inside the rim) the drone may
 come down onto the pad's top, away from it its bottom keeps `approach_clearance` above the pad's
 top (and the floor margin above the floor), with a linear ramp of `approach_ramp` between, so a
 drone cannot glide at pad height into its own pad's side; z_min is taken at the drone's
@@ -72,6 +72,9 @@ class SafetyConfig:
     """m the drone's bottom keeps above its own pad's top until it is over the pad."""
     approach_ramp: float = 0.15
     """m of horizontal distance over which that clearance ramps down to the pad's top."""
+    approach_inset: float = 0.03
+    """m inside the pad's rim where the ramp ends: at the rim the floor is already 2 cm above the
+    pad's top, so a drone whose centre is off the pad cannot come down onto it (a hard landing)."""
     escape_gain: float = 1.0
     """How much of a command pressing into a solid within `escape_band` of its safety radius is
     turned along the solid's side (0: none) — the way out of the barrier's deadlock."""
@@ -156,8 +159,10 @@ def escape(xp, cfg: SafetyConfig, radius: float, u, vec, mask):
     A barrier stops a drone that heads straight at a solid between it and its goal, and stops
     it for good: the filter's answer is the nearest safe command, which is to stand still. Each
     solid within `escape_band` of its safety radius adds, in proportion to how hard the command
-    presses into it and how close it is, a horizontal push along its side: counter-clockwise,
-    unless the command clearly leans (more than 30°) the other way. The filter then
+    presses into it and how close it is, a horizontal push along its side, always
+    counter-clockwise — a traffic rule: a side chosen by the command's lean flipped with it from
+    step to step (the drone stayed put), and at a 30° lean threshold 86.5 % of `static` episodes
+    succeeded against 94.6 % always counter-clockwise (the same policy, 1,000 episodes). The filter then
     keeps that command safe as it keeps any other. Two drones meeting head-on both turn
     counter-clockwise, and so pass each other."""
     if cfg.escape_gain <= 0:
@@ -169,12 +174,8 @@ def escape(xp, cfg: SafetyConfig, radius: float, u, vec, mask):
     near = xp.clip(1.0 - clearance / max(cfg.escape_band, 1e-6), 0.0, 1.0) * mask * (dist > 1e-6)
     u_xy = u[..., None, :2]
     press = xp.maximum(-xp.sum(n * u_xy, axis=-1), 0.0)
-    t = xp.stack([-n[..., 1], n[..., 0]], axis=-1)
-    # Counter-clockwise unless the command clearly leans the other way: a side chosen by the
-    # command's slight lean flipped with it from step to step, and the drone stayed put.
-    lean = xp.sqrt(xp.sum(u_xy * u_xy, axis=-1))
-    side = xp.where(xp.sum(t * u_xy, axis=-1) < -0.5 * lean, -1.0, 1.0)
-    push = xp.sum((cfg.escape_gain * near * press * side)[..., None] * t, axis=-2)
+    t = xp.stack([-n[..., 1], n[..., 0]], axis=-1)  # counter-clockwise about the solid
+    push = xp.sum((cfg.escape_gain * near * press)[..., None] * t, axis=-2)
     return xp.concatenate([u[..., :2] + push, u[..., 2:]], axis=-1)
 
 
@@ -186,7 +187,7 @@ def floor_height(xp, cfg: SafetyConfig, pos, drone_radius: float, pad=None, pad_
         return floor
     top = pad[..., 2]
     dist = xp.sqrt(xp.sum((pos[..., :2] - pad[..., :2]) ** 2, axis=-1))
-    away = xp.clip((dist - (pad_radius - drone_radius)) / max(cfg.approach_ramp, 1e-6), 0.0, 1.0)
+    away = xp.clip((dist - (pad_radius - cfg.approach_inset)) / max(cfg.approach_ramp, 1e-6), 0.0, 1.0)
     far = xp.maximum(floor, top + cfg.approach_clearance)
     return top + away * (far - top)
 

@@ -1,0 +1,86 @@
+"""`safeswarm bench pybullet`: drone control-steps per second of the PyBullet backend (1 and N
+drones, 1 and W Ray workers) beside the fast simulator evaluating the same scenario, same run.
+
+A drone control-step is one drone advanced by one policy step (1/policy_hz, with
+physics_hz/policy_hz physics steps inside), counted for every drone of the swarm at every step
+of an episode as gym-pybullet-drones counts its control steps. APF policy through the safety
+filter; compilation and Ray start-up are excluded (warm-up before the clock starts).
+"""
+
+from __future__ import annotations
+
+import time
+
+from safeswarm.bench.env_bench import with_drones
+from safeswarm.safety.barriers import SafetyConfig
+
+
+def _steps(metrics, n: int) -> int:
+    return int(metrics["steps"].sum()) * n
+
+
+def bench_serial(sc, episodes: int, seed: int = 0) -> dict:
+    from safeswarm.pybullet.episodes import PybulletEpisodes
+
+    runner = PybulletEpisodes(sc, "apf", SafetyConfig())
+    try:
+        runner.run(0, 1, seed + 1)  # compile
+        t = time.perf_counter()
+        m = runner.run(0, episodes, seed)
+        dt = time.perf_counter() - t
+    finally:
+        runner.close()
+    return {"seconds": dt, "drone_steps": _steps(m, sc.n_drones), "metrics": m}
+
+
+def bench_ray(sc, episodes: int, workers: int, seed: int = 0) -> dict:
+    from safeswarm.pybullet.parallel import RayPool
+
+    pool = RayPool(sc, "apf", SafetyConfig(), workers)
+    try:
+        pool.run(workers, seed + 1, progress=False)  # compile in every worker
+        t = time.perf_counter()
+        m = pool.run(episodes, seed, progress=False)
+        dt = time.perf_counter() - t
+    finally:
+        pool.close()
+    return {"seconds": dt, "drone_steps": _steps(m, sc.n_drones), "metrics": m}
+
+
+def bench_fast(sc, worlds: int, seed: int = 0) -> dict:
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.evaluation.runner import run_episodes
+    from safeswarm.policies import resolve
+
+    env = LandingEnv(sc, worlds, SafetyConfig())
+    policy = resolve("apf", env)
+    run_episodes(env, policy, worlds, seed + 1, progress=False)  # compile
+    t = time.perf_counter()
+    m = run_episodes(env, policy, worlds, seed, progress=False)
+    dt = time.perf_counter() - t
+    return {"seconds": dt, "drone_steps": _steps(m, sc.n_drones), "metrics": m}
+
+
+def bench_pybullet(sc, drones: list[int], workers: list[int], episodes: int, fast_worlds: int = 1024):
+    """Rows of (engine, drones, workers, drone control-steps/s, physics steps/s of the swarm),
+    and for each swarm size whether the parallel runs gave exactly the serial metrics."""
+    import numpy as np
+
+    rows, same = [], {}
+    for n in drones:
+        scn = with_drones(sc, n)
+        serial = None
+        for w in workers:
+            r = bench_serial(scn, episodes) if w == 1 else bench_ray(scn, episodes, w)
+            if w == 1:
+                serial = r
+            elif serial is not None:
+                same[(n, w)] = all(np.array_equal(serial["metrics"][k], r["metrics"][k]) for k in r["metrics"])
+            rate = r["drone_steps"] / r["seconds"]
+            rows.append({"engine": "pybullet", "drones": n, "workers": w, "drone_steps_per_s": rate,
+                         "physics_steps_per_s": rate / n * scn.substeps, "episodes": episodes})
+        f = bench_fast(scn, fast_worlds)
+        rate = f["drone_steps"] / f["seconds"]
+        rows.append({"engine": f"jax ({fast_worlds} worlds)", "drones": n, "workers": 1, "drone_steps_per_s": rate,
+                     "physics_steps_per_s": rate / n * scn.substeps, "episodes": fast_worlds})
+    return rows, same
