@@ -271,12 +271,37 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_deploy(args: argparse.Namespace) -> int:
+    import json
+
+    from safeswarm.deploy.run import deploy
+
+    out = _out_folder(args.out)
+    folder, station, _ = deploy(args.swarm, args.policy, args.sim, args.duration, out)
+    summary = json.loads((folder / "flight.json").read_text())
+    print(f"flight log: {folder} ({'simulated rehearsal' if args.sim else 'real flight'})")
+    num = lambda v, fmt: "–" if v is None else format(v, fmt)  # noqa: E731  (NaN is written as null)
+    for i, d in enumerate(summary["drones"]):
+        sp = summary.get("setpoints", [{}] * len(summary["drones"]))[i]
+        print(f"  drone {i}: {d['mode']:<8} landing error {num(d['landing_error_cm'], '.2f')} cm at "
+              f"{num(d['touchdown_s'], '.2f')} s; setpoints {num(sp.get('rate_hz'), '.1f')} Hz, "
+              f"jitter p99 {num(sp.get('jitter_p99_ms'), '.1f')} ms")
+    for e in summary["events"]:
+        print(f"  {e['t']:7.2f} s  drone {e['drone']}: {e['action']} ({e['cause']})")
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from safeswarm.report.training import training_figure
 
     run = Path(args.run)
     if not run.is_dir():
         raise SafeSwarmError(f"report {args.run}: no such run folder")
+    if (run / "flight.json").is_file():
+        from safeswarm.report.flight import flight_figure
+
+        print(f"wrote {flight_figure(run, Path(args.out) if args.out else None)}")
+        return 0
     out = training_figure(run, Path(args.out) if args.out else None)
     print(f"wrote {out}")
     return 0
@@ -445,6 +470,20 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--quiet", action="store_true", help="no progress bar")
     bt.add_argument("--json", help="also write the figures to this JSON file")
     bt.set_defaults(func=cmd_bench_train)
+
+    dp = sub.add_parser("deploy", help="fly a policy on Crazyflies tracked by motion capture (or rehearse it: --sim)",
+                        description="The ground station: checks the swarm file, the policy, the mocap server and "
+                                    "every drone before arming; takes off, streams the policy's filtered velocity "
+                                    "setpoints and the mocap poses, lands each drone on its pad; interlocks land or "
+                                    "stop drones on stale mocap, geofence exit, low battery, estimate/mocap "
+                                    "disagreement, loop overrun, link loss or the operator's key (type e + Enter).")
+    dp.add_argument("--swarm", required=True, help="the swarm file (YAML; see docs/deploy.md)")
+    dp.add_argument("--policy", default="pretrained:static", help="pretrained:NAME, a run folder or apf")
+    dp.add_argument("--sim", action="store_true", help="rehearse: the same station flying the fast simulator in "
+                                                       "real time instead of radios and mocap")
+    dp.add_argument("--duration", type=float, default=60.0, help="s of policy flight before every drone lands (default 60)")
+    dp.add_argument("--out", default="flight", help="flight log folder (default: flight/)")
+    dp.set_defaults(func=cmd_deploy)
 
     scn = sub.add_parser("scenario", help="list, show or check scenarios",
                          description="list: the built-ins; show: the resolved fields as YAML; "

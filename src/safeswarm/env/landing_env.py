@@ -21,7 +21,7 @@ from safeswarm.env.metrics import EpisodeMetrics, episode_metrics
 from safeswarm.env.observation import ObsLayout, global_state, local_observation
 from safeswarm.env.reward import RewardTerms, reward_terms
 from safeswarm.safety.barriers import SafetyConfig
-from safeswarm.safety.filter import Filtered, Limits, filter_velocity
+from safeswarm.safety.filter import Filtered, Limits, Sensed, filter_velocity
 from safeswarm.safety.sensing import sense
 from safeswarm.scenario.spec import Scenario
 from safeswarm.world.world import CRASHED, FLYING, LANDED, Geometry, World, WorldState, select_worlds
@@ -93,6 +93,13 @@ class LandingEnv:
     def reset_from(self, keys: Array) -> tuple[WorldState, Observation]:
         s = self.world.reset_from(keys)
         return s, self.observe(s, self.world.geometry(s), s.status == FLYING)
+
+    def perceive(self, s: WorldState) -> tuple[Observation, Sensed, Sensed]:
+        """What each drone observes and what its filter senses: for engines and ground stations
+        that run the policy and the filter themselves."""
+        g = self.world.geometry(s)
+        solids, drones = sense(self.world, s, g, self.scenario.sensing.k_obstacles, self.scenario.sensing.k_drones)
+        return self.observe(s, g, s.status == FLYING), solids, drones
 
     def _filter(self, s: WorldState, action: Array, alpha: Array | None) -> Filtered:
         if self.safety is None:

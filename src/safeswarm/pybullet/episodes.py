@@ -25,7 +25,6 @@ from safeswarm.pybullet.control import SwarmControl, Wrench
 from safeswarm.pybullet.engine import Scene, Touched, connect
 from safeswarm.safety.barriers import SafetyConfig
 from safeswarm.safety.filter import Filtered, Sensed, filter_velocity
-from safeswarm.safety.sensing import sense
 from safeswarm.world.world import FLYING, Contacts
 
 
@@ -70,10 +69,8 @@ class PybulletEpisodes:
     # -- the JAX world's parts of a step (one world) -----------------------------------------
     @partial(jax.jit, static_argnums=0)
     def _perceive(self, s):
-        env, w = self.env, self.world
-        g = w.geometry(s)
-        obs = env.observe(s, g, s.status == FLYING)
-        solids, drones = sense(w, s, g, self.sc.sensing.k_obstacles, self.sc.sensing.k_drones)
+        w = self.world
+        obs, solids, drones = self.env.perceive(s)
         first = lambda x: x[0]  # noqa: E731
         return (obs.local[0], jax.tree.map(first, solids), jax.tree.map(first, drones), w.drone_pos(s)[0],
                 w.ref_vel(s)[0], s.pad_pos[0], s.pad_vel[0], s.crowd.pos[0], s.crowd.vel[0], s.status[0])

@@ -1,0 +1,84 @@
+"""What every flight writes: FLIGHT/flight.npz (every policy tick's poses, pads, the policy's
+and the filter's commands, modes) and FLIGHT/flight.json (the interlock events, each drone's
+landing error and time, the streamed rates), both atomically; and reading them back."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from safeswarm.errors import SafeSwarmError
+from safeswarm.files import json_safe, write_text_atomic
+
+MODES = ("flying", "landing", "down", "stopped")
+
+
+def interval_stats(times: list[float], period: float) -> dict:
+    """Rate and timing jitter of a stream of call times: p50/p99 of |interval − period|."""
+    t = np.asarray(times, float)
+    if len(t) < 3:
+        return {"count": int(len(t)), "rate_hz": float("nan"), "jitter_p50_ms": float("nan"), "jitter_p99_ms": float("nan")}
+    d = np.diff(t)
+    j = np.abs(d - period) * 1e3
+    return {"count": int(len(t)), "rate_hz": float(1.0 / d.mean()), "jitter_p50_ms": float(np.percentile(j, 50)),
+            "jitter_p99_ms": float(np.percentile(j, 99))}
+
+
+class FlightLog:
+    def __init__(self, folder: Path, meta: dict):
+        self.folder = Path(folder)
+        self.meta = dict(meta)
+        self.rows: list[tuple] = []
+        self.events: list[dict] = []
+        self.t0 = 0.0
+
+    def start(self, t0: float):
+        self.t0 = t0
+
+    def event(self, t: float, drone: int, action: str, cause: str):
+        self.events.append({"t": t - self.t0 if self.t0 else 0.0, "drone": drone, "action": action, "cause": cause,
+                            "monotonic": t})
+
+    def tick(self, t, pos, pads, u_nom, u, changed, modes):
+        self.rows.append((t - self.t0, np.array(pos), np.array(pads), np.array(u_nom), np.array(u),
+                          np.array(changed), np.array([MODES.index(m) for m in modes])))
+
+    def finish(self, states, calls=None, policy_hz: int = 25, extpos_hz: int = 100):
+        self.folder.mkdir(parents=True, exist_ok=True)
+        cols = list(zip(*self.rows)) if self.rows else [[]] * 7
+        arrays = {k: np.stack(v) if len(v) else np.zeros((0,)) for k, v in
+                  zip(("t", "pos", "pads", "u_nominal", "u", "filter_changed", "mode"), cols)}
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        tmp = self.folder / f"flight.npz.{os.getpid()}.tmp"
+        tmp.write_bytes(buf.getvalue())
+        os.replace(tmp, self.folder / "flight.npz")
+        drones = [{"touchdown_s": s.touchdown_t, "landing_error_cm": s.touchdown_error * 100, "mode": s.mode}
+                  for s in states]
+        summary = {**self.meta, "events": self.events, "drones": drones}
+        if calls is not None:
+            n = len(states)
+            summary["setpoints"] = [interval_stats([t for t, _ in calls.of(i, "velocity")], 1.0 / policy_hz) for i in range(n)]
+            summary["extpos"] = [interval_stats([t for t, _ in calls.of(i, "extpos")], 1.0 / extpos_hz) for i in range(n)]
+        write_text_atomic(self.folder / "flight.json", json.dumps(json_safe(summary), indent=2) + "\n")
+        return self.folder
+
+
+def load_flight(folder: Path) -> tuple[dict, dict]:
+    folder = Path(folder)
+    try:
+        with np.load(folder / "flight.npz", allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        summary = json.loads((folder / "flight.json").read_text())
+    except FileNotFoundError as e:
+        raise SafeSwarmError(f"{folder}: not a flight log ({Path(e.filename).name} missing)") from None
+    except (ValueError, OSError, json.JSONDecodeError) as e:
+        raise SafeSwarmError(f"{folder}: flight log unreadable ({e})") from None
+    for k in ("t", "pos", "pads", "mode"):
+        if k not in arrays:
+            raise SafeSwarmError(f"{folder}/flight.npz: no {k!r} array")
+    return arrays, summary

@@ -1,0 +1,290 @@
+"""A drone as the ground station sees it: the real one over cflib, or the simulator's.
+
+Both give the station the same calls: connect, arm, takeoff, velocity setpoints, extpos, the
+landing sequence (notify-setpoint-stop, then high-level land: the Crazyflie ignores a land while
+low-level setpoints are still valid), emergency stop and its watchdog, and the telemetry the
+interlocks read (battery, the drone's own position estimate, when it last answered). Every call
+is recorded with its time, so the tests can check order and rates.
+
+`SimSwarm` is the rehearsal: the fast simulator (one world of the flight's scenario) stepped in
+real time in its own thread, drones commanded by velocity like the firmware's commander, with
+faults that can be injected: frozen mocap, a lost link, a draining battery, a drifting estimate.
+What it does not model: the radio's latency and loss, the firmware's high-level planner (a
+takeoff or land here is a velocity ramp), and an emergency stop (a real drone falls; here it
+freezes where it is).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from safeswarm.errors import SafeSwarmError
+
+
+class CallLog:
+    def __init__(self):
+        self.calls: list[tuple[float, int, str]] = []
+        self._lock = threading.Lock()
+
+    def add(self, drone: int, name: str):
+        with self._lock:
+            self.calls.append((time.monotonic(), drone, name))
+
+    def of(self, drone: int, name: str | None = None) -> list[tuple[float, str]]:
+        with self._lock:
+            return [(t, n) for t, d, n in self.calls if d == drone and (name is None or n == name)]
+
+
+class SimSwarm:
+    """The flight's scenario in the fast simulator, stepped at its policy rate in real time."""
+
+    MODES = ("idle", "takeoff", "velocity", "land", "stopped")
+
+    def __init__(self, scenario, log: CallLog | None = None):
+        from safeswarm.env.landing_env import LandingEnv
+        from safeswarm.evaluation.runner import episode_keys
+
+        self.sc = scenario
+        self.env = LandingEnv(scenario, 1, None)
+        self.world = self.env.world
+        self.s, _ = self.env.reset_from(episode_keys(0, 0, 1))
+        self.n = scenario.n_drones
+        self.dt = 1.0 / scenario.policy_hz
+        self.log = log or CallLog()
+        self.lock = threading.Lock()
+        self.mode = ["idle"] * self.n
+        self.cmd = np.zeros((self.n, 3))
+        self.target_z = np.zeros(self.n)
+        self.ramp = np.ones(self.n)
+        self.pos, self.vel, self.quat = self._read()
+        self.pad_pos = np.asarray(self.s.pad_pos)[0]
+        self.status = np.asarray(self.s.status)[0]
+        self.t0 = time.monotonic()
+        # Faults (the tests and the operator's rehearsal inject them)
+        self.mocap_frozen = np.zeros(self.n, bool)
+        self.link_lost = np.zeros(self.n, bool)
+        self.battery = np.full(self.n, 4.1)
+        self.drain_v_per_s = 0.0
+        self.estimate_offset = np.zeros((self.n, 3))
+        self._step = jax.jit(self.world.step)
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="sim-swarm", daemon=True)
+        self.frames: list[tuple[float, np.ndarray]] = []
+
+    def _read(self):
+        w, s = self.world, self.s
+        return (np.asarray(w.drone_pos(s))[0], np.asarray(w.drone_vel(s))[0], np.asarray(w.drone_quat(s))[0])
+
+    def start(self):
+        self._step(self.s, jnp.zeros((1, self.n, 3)))  # compile before the clock matters
+        self.t0 = time.monotonic()
+        self.thread.start()
+
+    def close(self):
+        self._stop.set()
+        if self.thread.is_alive():
+            self.thread.join(timeout=2)
+
+    def _velocity(self) -> np.ndarray:
+        v = np.zeros((self.n, 3))
+        for i, m in enumerate(self.mode):
+            if m == "velocity":
+                v[i] = self.cmd[i]
+            elif m in ("takeoff", "land"):
+                dz = self.target_z[i] - self.pos[i, 2]
+                v[i, 2] = np.clip(dz / max(self.ramp[i], 0.2) * 2.0, -0.5, 0.5)
+        return v
+
+    def _run(self):
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            with self.lock:
+                v = self._velocity()
+                frozen = np.array([m in ("idle", "stopped") for m in self.mode])
+            s = self.s
+            # Drones that are idle or stopped do not move: hold them with a zero command.
+            v[frozen] = 0.0
+            s, _ = self._step(s, jnp.asarray(v, jnp.float32)[None])
+            pos, vel, quat = (np.asarray(x)[0] for x in (self.world.drone_pos(s), self.world.drone_vel(s),
+                                                          self.world.drone_quat(s)))
+            with self.lock:
+                self.s = s
+                self.pos, self.vel, self.quat = pos, vel, quat
+                self.pad_pos = np.asarray(s.pad_pos)[0]
+                self.status = np.asarray(s.status)[0]
+                self.battery -= self.drain_v_per_s * self.dt
+                self.frames.append((time.monotonic(), pos.copy()))
+            next_t += self.dt
+            time.sleep(max(0.0, next_t - time.monotonic()))
+
+    # -- what motion capture sees ---------------------------------------------------------
+    def mocap_poses(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        with self.lock:
+            return {i: (self.pos[i].copy(), self.quat[i].copy()) for i in range(self.n) if not self.mocap_frozen[i]}
+
+
+class SimLink:
+    """One simulated drone's link: the calls a `CflibLink` takes, acting on `SimSwarm`."""
+
+    def __init__(self, swarm: SimSwarm, index: int, uri: str):
+        self.swarm, self.i, self.uri = swarm, index, uri
+        self.log = swarm.log
+        self.armed = False
+        self.last_packet = time.monotonic()
+
+    def _call(self, name: str):
+        self.log.add(self.i, name)
+        if not self.swarm.link_lost[self.i]:
+            self.last_packet = time.monotonic()
+            return True
+        return False
+
+    def connect(self, timeout_s: float = 5.0):
+        self._call("connect")
+
+    def arm(self):
+        if self._call("arm"):
+            self.armed = True
+
+    def takeoff(self, height: float, duration: float):
+        if self._call("takeoff"):
+            with self.swarm.lock:
+                self.swarm.mode[self.i] = "takeoff"
+                self.swarm.target_z[self.i] = height
+                self.swarm.ramp[self.i] = duration
+
+    def send_velocity_world(self, v):
+        if self._call("velocity"):
+            with self.swarm.lock:
+                if self.swarm.mode[self.i] in ("takeoff", "velocity"):
+                    self.swarm.mode[self.i] = "velocity"
+                    self.swarm.cmd[self.i] = np.asarray(v, float)
+
+    def send_extpos(self, p):
+        self._call("extpos")
+
+    def notify_setpoint_stop(self):
+        if self._call("notify_setpoint_stop"):
+            with self.swarm.lock:
+                if self.swarm.mode[self.i] == "velocity":
+                    self.swarm.mode[self.i] = "hover_hl"
+
+    def land(self, height: float, duration: float):
+        if self._call("land"):
+            with self.swarm.lock:
+                # The firmware ignores a land while low-level setpoints are valid: so does this.
+                if self.swarm.mode[self.i] in ("hover_hl", "takeoff"):
+                    self.swarm.mode[self.i] = "land"
+                    self.swarm.target_z[self.i] = height
+                    self.swarm.ramp[self.i] = duration
+
+    def emergency_stop(self):
+        if self._call("emergency_stop"):
+            with self.swarm.lock:
+                self.swarm.mode[self.i] = "stopped"
+
+    def watchdog(self):
+        self._call("watchdog")
+
+    # -- telemetry ----------------------------------------------------------------------------
+    def battery_v(self) -> float:
+        return float(self.swarm.battery[self.i])
+
+    def estimate(self) -> np.ndarray:
+        with self.swarm.lock:
+            return self.swarm.pos[self.i] + self.swarm.estimate_offset[self.i]
+
+    def alive_at(self) -> float:
+        if not self.swarm.link_lost[self.i]:
+            self.last_packet = max(self.last_packet, time.monotonic() - 0.02)  # telemetry at 50 Hz
+        return self.last_packet
+
+
+class CflibLink:
+    """A real Crazyflie over cflib (radio, USB or a UDP peer). Not exercised here without one."""
+
+    def __init__(self, uri: str, index: int, log: CallLog, cache: str = "./cache"):
+        import cflib.crtp
+        from cflib.crazyflie import Crazyflie
+
+        cflib.crtp.init_drivers()
+        self.uri, self.i, self.log = uri, index, log
+        self.cf = Crazyflie(rw_cache=cache)
+        self._battery = float("nan")
+        self._estimate = np.full(3, np.nan)
+        self.last_packet = float("-inf")
+        self._connected = threading.Event()
+        self.cf.connected.add_callback(lambda uri: self._connected.set())
+        self.cf.connection_lost.add_callback(lambda uri, msg: setattr(self, "last_packet", float("-inf")))
+
+    def connect(self, timeout_s: float = 5.0):
+        self.log.add(self.i, "connect")
+        self.cf.open_link(self.uri)
+        if not self._connected.wait(timeout_s):
+            self.cf.close_link()
+            raise SafeSwarmError(f"{self.uri}: no answer within {timeout_s:g} s (motors not armed)")
+        from cflib.crazyflie.log import LogConfig
+
+        self.cf.param.set_value("stabilizer.estimator", "2")  # Kalman: fuses extpos
+        self.cf.param.set_value("kalman.resetEstimation", "1")
+        time.sleep(0.1)
+        self.cf.param.set_value("kalman.resetEstimation", "0")
+        conf = LogConfig(name="safeswarm", period_in_ms=50)
+        for v in ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z", "pm.vbat"):
+            conf.add_variable(v, "float")
+        self.cf.log.add_config(conf)
+        conf.data_received_cb.add_callback(self._telemetry)
+        conf.start()
+
+    def _telemetry(self, timestamp, data, conf):
+        self.last_packet = time.monotonic()
+        self._estimate = np.array([data["stateEstimate.x"], data["stateEstimate.y"], data["stateEstimate.z"]])
+        self._battery = float(data["pm.vbat"])
+
+    def arm(self):
+        self.log.add(self.i, "arm")
+        self.cf.supervisor.send_arming_request(True)
+
+    def takeoff(self, height: float, duration: float):
+        self.log.add(self.i, "takeoff")
+        self.cf.high_level_commander.takeoff(height, duration)
+
+    def send_velocity_world(self, v):
+        self.log.add(self.i, "velocity")
+        self.cf.commander.send_velocity_world_setpoint(float(v[0]), float(v[1]), float(v[2]), 0.0)
+
+    def send_extpos(self, p):
+        self.log.add(self.i, "extpos")
+        self.cf.extpos.send_extpos(float(p[0]), float(p[1]), float(p[2]))
+
+    def notify_setpoint_stop(self):
+        self.log.add(self.i, "notify_setpoint_stop")
+        self.cf.commander.send_notify_setpoint_stop()
+
+    def land(self, height: float, duration: float):
+        self.log.add(self.i, "land")
+        self.cf.high_level_commander.land(height, duration)
+
+    def emergency_stop(self):
+        self.log.add(self.i, "emergency_stop")
+        self.cf.supervisor.send_emergency_stop()
+
+    def watchdog(self):
+        self.cf.supervisor.send_emergency_stop_watchdog()
+
+    def battery_v(self) -> float:
+        return self._battery
+
+    def estimate(self) -> np.ndarray:
+        return self._estimate
+
+    def alive_at(self) -> float:
+        return self.last_packet
+
+    def close(self):
+        self.cf.close_link()

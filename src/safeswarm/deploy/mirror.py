@@ -1,0 +1,40 @@
+"""Each drone's observation and filter input built from measured poses by the simulator's code.
+
+The station keeps a one-world copy of the flight's scenario (`scenario_for`) and overwrites its
+drones and pads with what motion capture says; the observation, the k nearest solids and drones
+and the filter's limits then come from the same functions training used — nothing re-derived.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from safeswarm.env.landing_env import LandingEnv
+from safeswarm.evaluation.runner import episode_keys
+
+
+class Mirror:
+    def __init__(self, scenario, safety):
+        self.env = LandingEnv(scenario, 1, safety)
+        self.s, _ = self.env.reset_from(episode_keys(0, 0, 1))
+        self.n = scenario.n_drones
+
+    @partial(jax.jit, static_argnums=0)
+    def _perceive(self, s, pos, vel, quat, pad_pos, pad_vel, status):
+        w = self.env.world
+        f = lambda x: jnp.asarray(x, jnp.float32)[None]  # noqa: E731
+        zero = jnp.zeros_like(f(pos))
+        sims, refs = w.with_drones(s, f(pos), f(vel), f(quat), zero, jnp.concatenate([f(pos), f(vel)], -1))
+        s = s.replace(sims=sims, refs=refs, pad_pos=f(pad_pos), pad_vel=f(pad_vel), status=jnp.asarray(status)[None])
+        obs, solids, drones = self.env.perceive(s)
+        first = lambda x: x[0]  # noqa: E731
+        return obs.local[0], jax.tree.map(first, solids), jax.tree.map(first, drones)
+
+    def perceive(self, pos, vel, quat, pad_pos, pad_vel, status):
+        """Observations (N, obs) and sensed solids/drones (numpy) for drones at pos/vel/quat
+        (N, 3/3/4, quat xyzw) over pads at pad_pos (N, 3, top centre); status (N,) FLYING etc."""
+        return jax.device_get(self._perceive(self.s, pos, vel, quat, pad_pos, pad_vel, np.asarray(status, np.int32)))

@@ -1,0 +1,104 @@
+"""`safeswarm deploy`: one flight, from the swarm file to the flight log.
+
+Everything that can be refused is refused before a motor is armed: the swarm file, the policy
+(made for this observation layout?), the mocap server (answers within its timeout? sees every
+drone's body?), each drone's link.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from safeswarm.errors import SafeSwarmError
+
+
+def _station_policy(name: str, env):
+    from safeswarm.pybullet.episodes import engine_policy
+
+    act = engine_policy(name, env)
+    rng = np.random.default_rng(0)
+    return lambda obs: act(rng, obs)
+
+
+def _operator_key(station):
+    """Enter `e` (or `stop`) on the terminal: every drone stops."""
+    def read():
+        for line in sys.stdin:
+            if line.strip().lower() in ("e", "stop", "q"):
+                station.emergency.set()
+                return
+    if sys.stdin is not None and sys.stdin.isatty():
+        threading.Thread(target=read, name="operator-key", daemon=True).start()
+
+
+def prepare(swarm_path, policy: str, sim: bool, out: Path, calls=None):
+    """Everything up to arming: (station, closers, swarm, sim) or one clear error."""
+    from safeswarm.deploy.flightlog import FlightLog
+    from safeswarm.deploy.links import CallLog, CflibLink, SimLink, SimSwarm
+    from safeswarm.deploy.mocap import MotionCaptureThread, SimMocap
+    from safeswarm.deploy.station import GroundStation
+    from safeswarm.deploy.swarm import load_swarm
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.safety import SafetyConfig
+    from safeswarm.scenario import load
+    from safeswarm.world.layout import check_feasible
+
+    swarm = load_swarm(swarm_path) if not hasattr(swarm_path, "drones") else swarm_path
+    sc = swarm.scenario_for(load(swarm.scenario)).validate()
+    check_feasible(sc)
+    policy_fn = _station_policy(policy, LandingEnv(sc, 1, None))  # a wrong policy file stops here
+    calls = calls or CallLog()
+    closers = []
+    sim_swarm = None
+    if sim:
+        sim_swarm = SimSwarm(sc, calls)
+        links = [SimLink(sim_swarm, i, d.uri) for i, d in enumerate(swarm.drones)]
+        mocap = SimMocap(sim_swarm, [d.body for d in swarm.drones], [d.pad for d in swarm.drones], swarm.extpos_hz)
+        sim_swarm.start()
+        closers.append(sim_swarm.close)
+    else:
+        mocap = MotionCaptureThread(swarm.mocap)
+    mocap.start()
+    closers.append(mocap.close)
+    wait = time.monotonic() + swarm.mocap.timeout_s
+    while time.monotonic() < wait and not all(mocap.poses.get(d.body) for d in swarm.drones):
+        time.sleep(0.02)
+    for i, d in enumerate(swarm.drones):
+        if mocap.poses.get(d.body) is None:
+            raise SafeSwarmError(f"drones[{i}].body: mocap has no rigid body {d.body!r} "
+                                 f"(it sees: {', '.join(sorted(mocap.poses.names())) or 'none'}; motors not armed)")
+        if d.pad and mocap.poses.get(d.pad) is None:
+            raise SafeSwarmError(f"drones[{i}].pad: mocap has no rigid body {d.pad!r} (motors not armed)")
+    if not sim:
+        links = [CflibLink(d.uri, i, calls) for i, d in enumerate(swarm.drones)]
+        for link in links:
+            link.connect(timeout_s=swarm.mocap.timeout_s)
+            closers.append(link.close)
+    from safeswarm.safety import SafetyConfig as _S  # noqa: F401
+
+    meta = {"swarm": str(swarm_path), "policy": policy, "sim": sim, "scenario": sc.name,
+            "policy_hz": swarm.policy_hz, "extpos_hz": swarm.extpos_hz, "pad_radius": sc.pads.radius,
+            "pad_height": sc.pads.height, "geofence": [list(swarm.geofence.low), list(swarm.geofence.high)],
+            "obstacles": {"cyl": [list(c) for c in sc.obstacles.fixed_cylinders],
+                          "box": [list(b) for b in sc.obstacles.fixed_boxes]}}
+    station = GroundStation(swarm, sc, policy_fn, SafetyConfig(), links, mocap, FlightLog(out, meta))
+    return station, closers, swarm, sim_swarm, calls
+
+
+def deploy(swarm_path, policy: str, sim: bool, duration_s: float, out: Path, operator_key: bool = True):
+    station, closers, swarm, sim_swarm, calls = prepare(swarm_path, policy, sim, out)
+    try:
+        if operator_key:
+            _operator_key(station)
+        station.take_off()
+        station.fly(duration_s)
+        time.sleep(2.5 if sim else 3.0)  # the high-level land runs on board
+    finally:
+        for close in reversed(closers):
+            close()
+    return station.log.finish(station.state, calls, swarm.policy_hz, swarm.extpos_hz), station, sim_swarm

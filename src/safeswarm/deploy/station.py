@@ -1,0 +1,195 @@
+"""The ground station: connect, take off, fly the policy through the safety filter, land.
+
+Two loops. The extpos loop (swarm file's `extpos_hz`) forwards each drone's latest mocap pose
+to it, and the emergency-stop watchdog at 2 Hz, so a drone's motors stop if the station dies.
+The policy loop (`policy_hz`) reads mocap, asks the interlocks, builds every flying drone's
+observation with the simulator's own code (`Mirror`), runs the policy (numpy) and the safety
+filter (its numpy twin), and streams world-frame velocity setpoints. A drone whose bottom is
+within `landing_height` of its pad's top (over the pad) gets the landing sequence:
+notify-setpoint-stop, then the high-level land. Every iteration is logged (`FlightLog`).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from safeswarm.deploy.flightlog import FlightLog
+from safeswarm.deploy.mirror import Mirror
+from safeswarm.deploy.supervisor import LAND, STOP, View, check
+from safeswarm.world.world import CRASHED, FLYING, LANDED
+
+FLY, LANDING, DOWN, STOPPED = "flying", "landing", "down", "stopped"
+
+
+@dataclass
+class DroneState:
+    mode: str = FLY
+    last_pos: np.ndarray | None = None
+    last_t: float = 0.0
+    vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    touchdown_t: float = float("nan")
+    touchdown_error: float = float("nan")
+
+
+class GroundStation:
+    def __init__(self, swarm, scenario, policy, safety, links, mocap, log: FlightLog):
+        from safeswarm.safety.filter import Limits
+
+        self.swarm, self.sc, self.policy, self.safety = swarm, scenario, policy, safety
+        self.links, self.mocap, self.log = links, mocap, log
+        self.n = len(links)
+        self.mirror = Mirror(scenario, safety)
+        self.limits = Limits.of(scenario)
+        self.state = [DroneState() for _ in range(self.n)]
+        self.emergency = threading.Event()
+        self._stop = threading.Event()
+        self.pad_top = scenario.pads.height
+        self.fixed_pads = [np.array([*d.pad_pose, self.pad_top]) if d.pad_pose else None for d in swarm.drones]
+        # Compile the observation program and touch the policy now: a first iteration that
+        # compiles would overrun the loop's deadline (and the interlock would land everyone).
+        z = np.zeros((self.n, 3))
+        obs, _, _ = self.mirror.perceive(z, z, np.tile([0.0, 0.0, 0.0, 1.0], (self.n, 1)), z, z, np.zeros(self.n))
+        self.policy(obs)
+
+    # -- what the station knows ---------------------------------------------------------------
+    def _pads(self) -> np.ndarray:
+        out = np.zeros((self.n, 3))
+        for i, d in enumerate(self.swarm.drones):
+            if self.fixed_pads[i] is not None:
+                out[i] = self.fixed_pads[i]
+            else:
+                p = self.mocap.poses.get(d.pad)
+                out[i] = (np.nan, np.nan, np.nan) if p is None else (p[0][0], p[0][1], self.pad_top)
+        return out
+
+    def _drones(self, now: float):
+        pos, quat, t = np.zeros((self.n, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (self.n, 1)), np.full(self.n, -np.inf)
+        for i, d in enumerate(self.swarm.drones):
+            p = self.mocap.poses.get(d.body)
+            if p is not None:
+                pos[i], quat[i], t[i] = p
+                st = self.state[i]
+                if st.last_pos is not None and p[2] > st.last_t:
+                    raw = (p[0] - st.last_pos) / (p[2] - st.last_t)
+                    st.vel = 0.5 * st.vel + 0.5 * raw  # mocap differences are noisy; a light low-pass
+                if st.last_pos is None or p[2] > st.last_t:
+                    st.last_pos, st.last_t = p[0].copy(), p[2]
+        return pos, quat, t
+
+    # -- sequences ------------------------------------------------------------------------------
+    def _land(self, i: int, cause: str, now: float):
+        st = self.state[i]
+        if st.mode in (LANDING, DOWN, STOPPED):
+            return
+        self.links[i].notify_setpoint_stop()  # before the land, or the firmware ignores it
+        self.links[i].land(self.pad_top, 2.0)
+        st.mode = DOWN if cause == "touchdown" else LANDING
+        self.log.event(now, i, "land", cause)
+
+    def _stop_drone(self, i: int, cause: str, now: float):
+        if self.state[i].mode == STOPPED:
+            return
+        self.links[i].emergency_stop()
+        self.state[i].mode = STOPPED
+        self.log.event(now, i, "stop", cause)
+
+    def _extpos_loop(self):
+        period = 1.0 / self.swarm.extpos_hz
+        next_t, last_watchdog = time.monotonic(), 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            for i, d in enumerate(self.swarm.drones):
+                p = self.mocap.poses.get(d.body)
+                if p is not None and now - p[2] <= self.swarm.interlocks.stale_mocap_s:
+                    self.links[i].send_extpos(p[0])
+            if now - last_watchdog >= 0.5:
+                for link in self.links:
+                    link.watchdog()
+                last_watchdog = now
+            next_t += period
+            time.sleep(max(0.0, next_t - time.monotonic()))
+
+    def take_off(self):
+        for link in self.links:
+            link.arm()
+        for link in self.links:
+            link.takeoff(self.swarm.takeoff_height, self.swarm.takeoff_s)
+        self.log.event(time.monotonic(), -1, "takeoff", f"to {self.swarm.takeoff_height} m")
+        time.sleep(self.swarm.takeoff_s + 0.5)
+
+    # -- the policy loop ----------------------------------------------------------------------
+    def fly(self, duration_s: float) -> None:
+        from safeswarm.safety.filter import Sensed, filter_velocity
+
+        sw, il = self.swarm, self.swarm.interlocks
+        period = 1.0 / sw.policy_hz
+        extpos = threading.Thread(target=self._extpos_loop, name="extpos", daemon=True)
+        extpos.start()
+        start = time.monotonic()
+        deadline = start
+        late = 0.0
+        self.log.start(start)
+        try:
+            while time.monotonic() - start < duration_s:
+                now = time.monotonic()
+                pos, quat, mocap_t = self._drones(now)
+                pads = self._pads()
+                view = View(now=now, mocap_time=mocap_t, mocap_pos=pos,
+                            estimate_pos=np.stack([np.asarray(l.estimate(), float) for l in self.links]),
+                            battery_v=np.array([l.battery_v() for l in self.links], float),
+                            link_time=np.array([l.alive_at() for l in self.links], float),
+                            loop_late=late, emergency=self.emergency.is_set())
+                for trig in check(view, il, sw.geofence.low, sw.geofence.high):
+                    (self._stop_drone if trig.action == STOP else self._land)(trig.drone, trig.cause, now)
+                # Touch-down: the drone's bottom at its pad's top, over the pad.
+                for i, st in enumerate(self.state):
+                    bottom = pos[i, 2] - self.sc.drones.height / 2
+                    off = float(np.linalg.norm(pos[i, :2] - pads[i, :2]))
+                    if st.mode == FLY and bottom - self.pad_top <= il.landing_height and off <= self.sc.pads.radius:
+                        st.touchdown_t, st.touchdown_error = now - start, off
+                        self._land(i, "touchdown", now)
+                flying = np.array([st.mode == FLY for st in self.state])
+                vel = np.stack([st.vel for st in self.state])
+                u_nom = np.zeros((self.n, 3))
+                u = np.zeros((self.n, 3))
+                changed = np.zeros(self.n, bool)
+                if flying.any():
+                    status = np.where(flying, FLYING, LANDED)
+                    obs, solids, drones = self.mirror.perceive(pos, vel, quat, pads, np.zeros((self.n, 3)), status)
+                    u_nom, alpha = self.policy(obs)
+                    f = filter_velocity(np, self.safety, self.limits, pos.astype(np.float32), u_nom.astype(np.float32),
+                                        Sensed(*(np.asarray(x) for x in solids)),
+                                        Sensed(*(np.asarray(x) for x in drones)), u_ref=vel.astype(np.float32),
+                                        pad=pads.astype(np.float32))
+                    u, changed = np.asarray(f.u, float), np.asarray(f.changed)
+                    for i in np.flatnonzero(flying):
+                        self.links[i].send_velocity_world(u[i])
+                self.log.tick(now, pos, pads, u_nom, u, changed, [st.mode for st in self.state])
+                if all(st.mode in (DOWN, STOPPED, LANDING) for st in self.state):
+                    break
+                deadline += period
+                sleep = deadline - time.monotonic()
+                if sleep > 0:
+                    time.sleep(sleep)
+                    late = 0.0
+                else:
+                    late = -sleep
+            else:
+                for i in range(self.n):
+                    self._land(i, "flight time over", time.monotonic())
+        finally:
+            self._stop.set()
+            extpos.join(timeout=1)
+
+
+def sim_status(swarm_sim) -> np.ndarray:
+    """The simulated world's own verdict per drone (FLYING, LANDED, CRASHED)."""
+    with swarm_sim.lock:
+        return swarm_sim.status.copy()
+
+
+__all__ = ["GroundStation", "sim_status", "FLY", "LANDING", "DOWN", "STOPPED", "CRASHED"]
