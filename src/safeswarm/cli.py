@@ -450,7 +450,7 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--scenario", **SCENARIO_ARG)
     bp.add_argument("--drones", type=_positive_int, nargs="+", default=[1, 4], help="swarm sizes (default: 1 4)")
     bp.add_argument("--workers", type=_positive_int, nargs="+", default=[1, 2], help="Ray workers (default: 1 2)")
-    bp.add_argument("--episodes", type=_positive_int, default=8, help="PyBullet episodes per row (default: 8)")
+    bp.add_argument("--episodes", type=_positive_int, default=16, help="PyBullet episodes per row (default: 16)")
     bp.add_argument("--fast-worlds", type=_positive_int, default=1024, help="fast-simulator batch (default: 1024)")
     bp.add_argument("--json", help="also write the rows to this JSON file")
     bp.set_defaults(func=cmd_bench_pybullet)

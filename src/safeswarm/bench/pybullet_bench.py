@@ -75,7 +75,8 @@ def bench_pybullet(sc, drones: list[int], workers: list[int], episodes: int, fas
             if w == 1:
                 serial = r
             elif serial is not None:
-                same[(n, w)] = all(np.array_equal(serial["metrics"][k], r["metrics"][k]) for k in r["metrics"])
+                same[(n, w)] = all(np.array_equal(a, b, equal_nan=a.dtype.kind == "f")  # NaN: did not land
+                                   for a, b in ((serial["metrics"][k], r["metrics"][k]) for k in r["metrics"]))
             rate = r["drone_steps"] / r["seconds"]
             rows.append({"engine": "pybullet", "drones": n, "workers": w, "drone_steps_per_s": rate,
                          "physics_steps_per_s": rate / n * scn.substeps, "episodes": episodes})

@@ -17,7 +17,7 @@ from tqdm import tqdm
 from safeswarm.env.metrics import EpisodeMetrics
 from safeswarm.errors import SafeSwarmError
 
-CHUNK = 4  # episodes per request: small enough for an even spread and a live progress bar
+CHUNK = 1  # episodes per request: episodes last 3–30 s of flight, so one at a time spreads them evenly
 
 
 def _concat(parts: list[dict]) -> dict[str, np.ndarray]:
