@@ -172,3 +172,21 @@ def test_pedestrians_in_open_space_walk_near_their_preferred_speed():
             speeds.append(np.linalg.norm(np.asarray(s.crowd.vel), axis=-1))
     ratio = np.mean(speeds) / float(np.mean(np.asarray(s.crowd.speed)))
     assert 0.6 < ratio <= 1.3, ratio
+
+
+def test_sampled_pads_and_starts_keep_clear_of_fixed_obstacles():
+    import jax
+    import numpy as np
+
+    from safeswarm.scenario import load
+    from safeswarm.scenario.spec import Obstacles
+    from safeswarm.world.layout import sample_layout
+
+    base = load("static")
+    sc = replace(base, obstacles=Obstacles(cylinders=1, boxes=1, fixed_cylinders=((0.0, 0.0, 0.5, 2.0),),
+                                           fixed_boxes=((1.5, -1.0, 0.4, 0.3, 1.0),))).validate()
+    layouts = jax.vmap(lambda k: sample_layout(k, sc))(jax.random.split(jax.random.key(0), 256))
+    pads, starts = np.asarray(layouts.pad_origin), np.asarray(layouts.start)[..., :2]
+    for centre, rho in (((0.0, 0.0), 0.5), ((1.5, -1.0), float(np.hypot(0.4, 0.3)))):
+        assert np.linalg.norm(pads - centre, axis=-1).min() >= rho + sc.pads.radius
+        assert np.linalg.norm(starts - centre, axis=-1).min() >= rho + sc.drones.radius

@@ -74,7 +74,7 @@ class SimSwarm:
         self._step = jax.jit(self.world.step)
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name="sim-swarm", daemon=True)
-        self.frames: list[tuple[float, np.ndarray]] = []
+        self.frame_t = time.monotonic()  # when the simulator produced its latest state
 
     def _read(self):
         w, s = self.world, self.s
@@ -118,14 +118,16 @@ class SimSwarm:
                 self.pad_pos = np.asarray(s.pad_pos)[0]
                 self.status = np.asarray(s.status)[0]
                 self.battery -= self.drain_v_per_s * self.dt
-                self.frames.append((time.monotonic(), pos.copy()))
+                self.frame_t = time.monotonic()
             next_t += self.dt
             time.sleep(max(0.0, next_t - time.monotonic()))
 
     # -- what motion capture sees ---------------------------------------------------------
-    def mocap_poses(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    def mocap_poses(self) -> tuple[float, dict[int, tuple[np.ndarray, np.ndarray]]]:
+        """The latest simulated state's time and the poses a mocap system would see in it."""
         with self.lock:
-            return {i: (self.pos[i].copy(), self.quat[i].copy()) for i in range(self.n) if not self.mocap_frozen[i]}
+            return self.frame_t, {i: (self.pos[i].copy(), self.quat[i].copy()) for i in range(self.n)
+                                  if not self.mocap_frozen[i]}
 
 
 class SimLink:

@@ -134,10 +134,16 @@ class SimMocap:
     def _run(self):
         period = 1.0 / self.hz
         next_t = time.monotonic()
+        last = None
         while not self._stop.is_set():
             now = time.monotonic()
-            for i, (pos, quat) in self.swarm.mocap_poses().items():
-                self.poses.put(self.bodies[i], pos, quat, now)
+            frame_t, poses = self.swarm.mocap_poses()
+            # A frame per simulator state, stamped when it was made: polling faster than the
+            # simulator steps must not look like a drone at rest.
+            if frame_t != last:
+                for i, (pos, quat) in poses.items():
+                    self.poses.put(self.bodies[i], pos, quat, frame_t)
+                last = frame_t
             with self.swarm.lock:
                 pads = self.swarm.pad_pos.copy()
             for j, name in enumerate(self.pads):

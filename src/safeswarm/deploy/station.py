@@ -28,9 +28,9 @@ FLY, LANDING, DOWN, STOPPED = "flying", "landing", "down", "stopped"
 @dataclass
 class DroneState:
     mode: str = FLY
-    last_pos: np.ndarray | None = None
-    last_t: float = 0.0
+    history: list = field(default_factory=list)  # recent (time, position) from mocap
     vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    command: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the last setpoint sent
     touchdown_t: float = float("nan")
     touchdown_error: float = float("nan")
 
@@ -73,11 +73,14 @@ class GroundStation:
             if p is not None:
                 pos[i], quat[i], t[i] = p
                 st = self.state[i]
-                if st.last_pos is not None and p[2] > st.last_t:
-                    raw = (p[0] - st.last_pos) / (p[2] - st.last_t)
-                    st.vel = 0.5 * st.vel + 0.5 * raw  # mocap differences are noisy; a light low-pass
-                if st.last_pos is None or p[2] > st.last_t:
-                    st.last_pos, st.last_t = p[0].copy(), p[2]
+                if not st.history or p[2] > st.history[-1][0]:
+                    st.history.append((p[2], p[0].copy()))
+                # Velocity over the last policy period: single-frame mocap differences are noisy.
+                span = 1.0 / self.swarm.policy_hz
+                while len(st.history) > 2 and st.history[1][0] <= p[2] - span:
+                    st.history.pop(0)
+                (t0, p0), (t1, p1) = st.history[0], st.history[-1]
+                st.vel = (p1 - p0) / (t1 - t0) if t1 > t0 else np.zeros(3)
         return pos, quat, t
 
     # -- sequences ------------------------------------------------------------------------------
@@ -163,11 +166,13 @@ class GroundStation:
                     u_nom, alpha = self.policy(obs)
                     f = filter_velocity(np, self.safety, self.limits, pos.astype(np.float32), u_nom.astype(np.float32),
                                         Sensed(*(np.asarray(x) for x in solids)),
-                                        Sensed(*(np.asarray(x) for x in drones)), u_ref=vel.astype(np.float32),
+                                        Sensed(*(np.asarray(x) for x in drones)),
+                                        u_ref=np.stack([st.command for st in self.state]).astype(np.float32),
                                         pad=pads.astype(np.float32))
                     u, changed = np.asarray(f.u, float), np.asarray(f.changed)
                     for i in np.flatnonzero(flying):
                         self.links[i].send_velocity_world(u[i])
+                        self.state[i].command = u[i].copy()
                 self.log.tick(now, pos, pads, u_nom, u, changed, [st.mode for st in self.state])
                 if all(st.mode in (DOWN, STOPPED, LANDING) for st in self.state):
                     break

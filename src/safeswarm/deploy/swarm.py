@@ -28,6 +28,7 @@ from safeswarm.errors import SafeSwarmError
 from safeswarm.scenario.io import from_dict
 
 MOCAP_SYSTEMS = ("vicon", "optitrack", "qualisys", "mock")
+FENCE_MARGIN = 0.3  # m between the filter's walls and the geofence
 
 
 @dataclass(frozen=True)
@@ -58,8 +59,9 @@ class Interlocks:
     """A policy-loop iteration this late: every drone lands (the commands are no longer fresh)."""
     link_timeout_s: float = 0.5
     """No answer from a drone's link for this long: stop it (the firmware levels out, then cuts)."""
-    landing_height: float = 0.03
-    """m above its pad's top at which a drone counts as down and the landing sequence runs."""
+    landing_height: float = 0.01
+    """m above its pad's top at which a drone counts as down and the landing sequence runs (the
+    policy centres itself on the way down: at 3 cm the rehearsal's errors were 2–3x the simulator's)."""
 
 
 @dataclass(frozen=True)
@@ -161,8 +163,11 @@ class SwarmFile:
         cyl = tuple((o.pose[0], o.pose[1], o.radius, o.height) for o in self.obstacles if o.kind == "cylinder" and o.pose)
         box = tuple((o.pose[0], o.pose[1], o.half_size[0], o.half_size[1], o.height)
                     for o in self.obstacles if o.kind == "box" and o.pose)
-        size = (2 * max(abs(self.geofence.low[0]), abs(self.geofence.high[0])),
-                2 * max(abs(self.geofence.low[1]), abs(self.geofence.high[1])))
+        # The arena (the filter's walls, where a rehearsal places pads and starts) lies inside the
+        # geofence by FENCE_MARGIN, so the filter keeps drones from the fence.
+        size = tuple(2 * min(abs(self.geofence.low[k]), abs(self.geofence.high[k])) - 2 * FENCE_MARGIN for k in (0, 1))
+        if min(size) <= 0.5:
+            raise SafeSwarmError("geofence: too small for a flight (under 0.5 m inside its margin)")
         pads = base.pads
         if all(d.pad_pose for d in self.drones):
             pads = replace(pads, positions=tuple(tuple(d.pad_pose) for d in self.drones), motion=("static",))

@@ -59,6 +59,18 @@ def sample_layout(key: Array, sc: Scenario) -> Layout:
     keys = iter(jax.random.split(key, 64 + 4 * n + 2 * sc.obstacles.count + 2 * sc.pedestrians.count))
     ok = jnp.array(True)
 
+    # Fixed obstacles are where they are: sampled pads and starts keep clear of them (sampled
+    # obstacles are placed afterwards, clear of pads and starts).
+    fixed = [(jnp.asarray(c[:2], jnp.float32), float(c[2])) for c in sc.obstacles.fixed_cylinders]
+    fixed += [(jnp.asarray(b[:2], jnp.float32), float(np.hypot(b[2], b[3]))) for b in sc.obstacles.fixed_boxes]
+    clear = sc.obstacles.clearance
+
+    def clear_of_fixed(xy: Array, reach: float) -> Array:
+        valid = jnp.ones(xy.shape[:-1], bool)
+        for centre, rho in fixed:
+            valid &= jnp.linalg.norm(xy - centre, axis=-1) >= rho + reach + clear
+        return valid
+
     # Pads: path centres far enough apart that whole paths never meet.
     if sc.pads.positions:
         pad_origin = jnp.asarray(sc.pads.positions, dtype=jnp.float32)
@@ -66,7 +78,7 @@ def sample_layout(key: Array, sc: Scenario) -> Layout:
         placed = []
         for _ in range(n):
             cand = _uniform(next(keys), (CANDIDATES, 2), -(half - sweep - 0.05), half - sweep - 0.05)
-            valid = jnp.ones(CANDIDATES, bool)
+            valid = clear_of_fixed(cand, sweep)
             for q in placed:
                 valid &= jnp.linalg.norm(cand - q, axis=-1) >= 2 * sweep + sc.pads.min_separation
             choice, good = _pick(cand, valid)
@@ -92,7 +104,7 @@ def sample_layout(key: Array, sc: Scenario) -> Layout:
             xy = pad_origin[i] + dist[:, None] * jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)
             z = _uniform(k3, (CANDIDATES,), *sc.drones.start_height)
             cand = jnp.concatenate([xy, z[:, None]], -1)
-            valid = jnp.all(jnp.abs(xy) <= half - 0.3, axis=-1)
+            valid = jnp.all(jnp.abs(xy) <= half - 0.3, axis=-1) & clear_of_fixed(xy, r_d)
             valid &= jnp.all(jnp.linalg.norm(xy[:, None] - pad_origin[None], axis=-1) >= sweep + r_d + 0.1, axis=-1)
             for q in starts:
                 valid &= jnp.linalg.norm(cand - q, axis=-1) >= sc.drones.min_start_separation
@@ -103,7 +115,6 @@ def sample_layout(key: Array, sc: Scenario) -> Layout:
 
     # Obstacles: sizes first, then centres near start-to-pad lines (or anywhere).
     obs = sc.obstacles
-    clear = obs.clearance
     rho_placed, centre_placed = [], []
 
     def place(rho: Array) -> tuple[Array, Array]:
