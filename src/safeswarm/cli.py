@@ -130,7 +130,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     print(f"reproduce: {episodes} episodes per method and scenario, seed {args.seed}")
     rows = suite.evaluate_suite(episodes, args.seed, args.batch, progress=not args.quiet)
     pb_episodes = args.pybullet_episodes if args.pybullet_episodes is not None else (10 if args.quick else 200)
-    engines = (suite.evaluate_engines(pb_episodes, args.seed, args.batch, args.workers, progress=not args.quiet)
+    engines = (suite.evaluate_engines(pb_episodes, args.seed, min(args.batch, episodes), args.workers,
+                                      progress=not args.quiet)
                if pb_episodes > 0 else None)
     images = suite.figures(out, rows, args.seed, animate=not args.no_animation, progress=not args.quiet)
     md, page = suite.write_report(out, rows, images, suite.command_line(), episodes, args.seed,

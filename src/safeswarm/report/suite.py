@@ -100,7 +100,8 @@ ENGINE_SCENARIOS = ("static", "moving")
 def evaluate_engines(episodes: int, seed: int, batch: int, workers: int = 1, progress: bool = True,
                      scenarios=ENGINE_SCENARIOS) -> list[dict]:
     """SafeSwarm's shipped policy on the same first `episodes` held-out episodes in the fast
-    simulator and in PyBullet: one entry per scenario and engine."""
+    simulator and in PyBullet: one entry per scenario and engine. `batch`: the fast simulator's
+    worlds (pass the suite's, and its compiled program is reused; extra worlds are dropped)."""
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.evaluation.runner import run_episodes
     from safeswarm.evaluation.summary import summarize
@@ -117,7 +118,7 @@ def evaluate_engines(episodes: int, seed: int, batch: int, workers: int = 1, pro
                         "note": f"not shipped ({policy})"})
             continue
         sc = load(name)
-        env = LandingEnv(sc, min(batch, episodes), SafetyConfig())
+        env = LandingEnv(sc, batch, SafetyConfig())
         if progress:
             print(f"  {name:<7} SafeSwarm, fast simulator and PyBullet ({episodes} episodes) ...", flush=True)
         fast = summarize(run_episodes(env, resolve(policy, env), episodes, seed, progress=progress), seed)
