@@ -192,6 +192,13 @@ def test_rehearsal_lands_with_the_sequence_in_order_at_the_configured_rates(tmp_
     assert summary["setpoints"][0]["rate_hz"] == pytest.approx(25.0, rel=0.05)
     assert summary["extpos"][0]["rate_hz"] == pytest.approx(100.0, rel=0.1)
     assert int(sim.status[0]) == 1  # the simulated world agrees: landed on its pad
+    # The flight log draws: 3D trajectories and the landing bars, real PNGs.
+    import matplotlib.image as mpimg
+
+    from safeswarm.report.flight import flight_figure
+
+    for png in flight_figure(tmp_path / "flight"):
+        assert mpimg.imread(png).shape[0] > 100
 
 
 def _first(calls, drone, name, after):

@@ -301,7 +301,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     if (run / "flight.json").is_file():
         from safeswarm.report.flight import flight_figure
 
-        print(f"wrote {flight_figure(run, Path(args.out) if args.out else None)}")
+        print("wrote " + " and ".join(str(p) for p in flight_figure(run, Path(args.out) if args.out else None)))
         return 0
     out = training_figure(run, Path(args.out) if args.out else None)
     print(f"wrote {out}")

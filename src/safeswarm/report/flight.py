@@ -29,7 +29,8 @@ def flight_recording(arrays: dict, summary: dict) -> Recording:
                      cyl=cyl[None], box=box[None], steps=np.array([len(pos) - 1]), touchdown_error=err[None], meta=meta)
 
 
-def flight_figure(folder: Path, out: Path | None = None) -> Path:
+def flight_figure(folder: Path, out: Path | None = None) -> tuple[Path, Path]:
+    """Draws FOLDER/flight-3d.png and the landing bars (`out`, default FOLDER/flight.png)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -60,4 +61,4 @@ def flight_figure(folder: Path, out: Path | None = None) -> Path:
     fig.savefig(tmp, dpi=110)
     plt.close(fig)
     tmp.replace(out)
-    return three_d if out is None else out
+    return three_d, out
