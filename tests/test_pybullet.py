@@ -109,7 +109,6 @@ def test_contacts_are_reported_by_kind():
     import pybullet as p
 
     from safeswarm.pybullet.engine import Scene, connect
-    from safeswarm.world.layout import Layout  # noqa: F401  (the layout fields the scene reads)
 
     sc = fixed(n=3, starts=((0.4, 0.0, 1.0), (2.0, 2.0, 1.0), (2.5, 2.0, 1.0)), pads=((-2, -2), (2, -2), (-2, 2)),
                cylinders=((0.0, 0.0, 0.25, 2.0),))

@@ -79,8 +79,6 @@ def prepare(swarm_path, policy: str, sim: bool, out: Path, calls=None):
         for link in links:
             link.connect(timeout_s=swarm.mocap.timeout_s)
             closers.append(link.close)
-    from safeswarm.safety import SafetyConfig as _S  # noqa: F401
-
     meta = {"swarm": str(swarm_path), "policy": policy, "sim": sim, "scenario": sc.name,
             "policy_hz": swarm.policy_hz, "extpos_hz": swarm.extpos_hz, "pad_radius": sc.pads.radius,
             "pad_height": sc.pads.height, "geofence": [list(swarm.geofence.low), list(swarm.geofence.high)],

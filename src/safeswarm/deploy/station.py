@@ -19,8 +19,8 @@ import numpy as np
 
 from safeswarm.deploy.flightlog import FlightLog
 from safeswarm.deploy.mirror import Mirror
-from safeswarm.deploy.supervisor import LAND, STOP, View, check
-from safeswarm.world.world import CRASHED, FLYING, LANDED
+from safeswarm.deploy.supervisor import STOP, View, check
+from safeswarm.world.world import FLYING, LANDED
 
 FLY, LANDING, DOWN, STOPPED = "flying", "landing", "down", "stopped"
 
@@ -197,4 +197,4 @@ def sim_status(swarm_sim) -> np.ndarray:
         return swarm_sim.status.copy()
 
 
-__all__ = ["GroundStation", "sim_status", "FLY", "LANDING", "DOWN", "STOPPED", "CRASHED"]
+__all__ = ["GroundStation", "sim_status", "FLY", "LANDING", "DOWN", "STOPPED"]
