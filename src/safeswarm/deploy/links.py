@@ -43,8 +43,6 @@ class CallLog:
 class SimSwarm:
     """The flight's scenario in the fast simulator, stepped at its policy rate in real time."""
 
-    MODES = ("idle", "takeoff", "velocity", "land", "stopped")
-
     def __init__(self, scenario, log: CallLog | None = None):
         from safeswarm.env.landing_env import LandingEnv
         from safeswarm.evaluation.runner import episode_keys
@@ -61,7 +59,7 @@ class SimSwarm:
         self.cmd = np.zeros((self.n, 3))
         self.target_z = np.zeros(self.n)
         self.ramp = np.ones(self.n)
-        self.pos, self.vel, self.quat = self._read()
+        self.pos, self.vel, self.quat = self._read(self.s)
         self.pad_pos = np.asarray(self.s.pad_pos)[0]
         self.status = np.asarray(self.s.status)[0]
         self.t0 = time.monotonic()
@@ -76,8 +74,8 @@ class SimSwarm:
         self.thread = threading.Thread(target=self._run, name="sim-swarm", daemon=True)
         self.frame_t = time.monotonic()  # when the simulator produced its latest state
 
-    def _read(self):
-        w, s = self.world, self.s
+    def _read(self, s):
+        w = self.world
         return (np.asarray(w.drone_pos(s))[0], np.asarray(w.drone_vel(s))[0], np.asarray(w.drone_quat(s))[0])
 
     def start(self):
@@ -110,8 +108,7 @@ class SimSwarm:
             # Drones that are idle or stopped do not move: hold them with a zero command.
             v[frozen] = 0.0
             s, _ = self._step(s, jnp.asarray(v, jnp.float32)[None])
-            pos, vel, quat = (np.asarray(x)[0] for x in (self.world.drone_pos(s), self.world.drone_vel(s),
-                                                          self.world.drone_quat(s)))
+            pos, vel, quat = self._read(s)
             with self.lock:
                 self.s = s
                 self.pos, self.vel, self.quat = pos, vel, quat

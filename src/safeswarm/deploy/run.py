@@ -43,7 +43,7 @@ def prepare(swarm_path, policy: str, sim: bool, out: Path, calls=None):
     from safeswarm.deploy.mocap import MotionCaptureThread, SimMocap
     from safeswarm.deploy.station import GroundStation
     from safeswarm.deploy.swarm import load_swarm
-    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.deploy.mirror import Mirror
     from safeswarm.safety import SafetyConfig
     from safeswarm.scenario import load
     from safeswarm.world.layout import check_feasible
@@ -51,7 +51,8 @@ def prepare(swarm_path, policy: str, sim: bool, out: Path, calls=None):
     swarm = load_swarm(swarm_path) if not hasattr(swarm_path, "drones") else swarm_path
     sc = swarm.scenario_for(load(swarm.scenario)).validate()
     check_feasible(sc)
-    policy_fn = _station_policy(policy, LandingEnv(sc, 1, None))  # a wrong policy file stops here
+    mirror = Mirror(sc, SafetyConfig())
+    policy_fn = _station_policy(policy, mirror.env)  # a wrong policy file stops here
     calls = calls or CallLog()
     closers = []
     sim_swarm = None
@@ -84,7 +85,7 @@ def prepare(swarm_path, policy: str, sim: bool, out: Path, calls=None):
             "pad_height": sc.pads.height, "geofence": [list(swarm.geofence.low), list(swarm.geofence.high)],
             "obstacles": {"cyl": [list(c) for c in sc.obstacles.fixed_cylinders],
                           "box": [list(b) for b in sc.obstacles.fixed_boxes]}}
-    station = GroundStation(swarm, sc, policy_fn, SafetyConfig(), links, mocap, FlightLog(out, meta))
+    station = GroundStation(swarm, mirror, policy_fn, links, mocap, FlightLog(out, meta))
     return station, closers, swarm, sim_swarm, calls
 
 

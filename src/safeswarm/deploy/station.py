@@ -36,13 +36,14 @@ class DroneState:
 
 
 class GroundStation:
-    def __init__(self, swarm, scenario, policy, safety, links, mocap, log: FlightLog):
+    def __init__(self, swarm, mirror: Mirror, policy, links, mocap, log: FlightLog):
         from safeswarm.safety.filter import Limits
 
-        self.swarm, self.sc, self.policy, self.safety = swarm, scenario, policy, safety
+        scenario = mirror.env.scenario
+        self.swarm, self.sc, self.policy, self.safety = swarm, scenario, policy, mirror.env.safety
         self.links, self.mocap, self.log = links, mocap, log
         self.n = len(links)
-        self.mirror = Mirror(scenario, safety)
+        self.mirror = mirror
         self.limits = Limits.of(scenario)
         self.state = [DroneState() for _ in range(self.n)]
         self.emergency = threading.Event()
@@ -190,11 +191,3 @@ class GroundStation:
             self._stop.set()
             extpos.join(timeout=1)
 
-
-def sim_status(swarm_sim) -> np.ndarray:
-    """The simulated world's own verdict per drone (FLYING, LANDED, CRASHED)."""
-    with swarm_sim.lock:
-        return swarm_sim.status.copy()
-
-
-__all__ = ["GroundStation", "sim_status", "FLY", "LANDING", "DOWN", "STOPPED"]

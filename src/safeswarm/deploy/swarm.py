@@ -22,10 +22,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import yaml
-
 from safeswarm.errors import SafeSwarmError
-from safeswarm.scenario.io import from_dict
+from safeswarm.scenario.io import from_dict, read_yaml
 
 MOCAP_SYSTEMS = ("vicon", "optitrack", "qualisys", "mock")
 FENCE_MARGIN = 0.3  # m between the filter's walls and the geofence
@@ -180,10 +178,4 @@ class SwarmFile:
 
 def load_swarm(path: str | Path) -> SwarmFile:
     path = Path(path)
-    if not path.is_file():
-        raise SafeSwarmError(f"--swarm {path}: no such file")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise SafeSwarmError(f"--swarm {path}: not valid YAML ({str(e).splitlines()[0]})") from None
-    return from_dict(SwarmFile, data, "swarm").validate()
+    return from_dict(SwarmFile, read_yaml(path, f"--swarm {path}"), "swarm").validate()

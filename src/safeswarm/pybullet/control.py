@@ -23,7 +23,7 @@ from flax import struct
 from jax import Array
 from jax.scipy.spatial.transform import Rotation
 
-from safeswarm.world.drones import trimmed_controller_mass, velocity_setpoint
+from safeswarm.world.drones import rotor_speed_for, trimmed_controller_mass, velocity_setpoint
 
 RPM_TO_RAD = 2 * np.pi / 60
 
@@ -76,15 +76,6 @@ def rotor_positions(model: str) -> np.ndarray:
     d = load_fn_params(dynamics, model)
     mix, arm = np.asarray(d["mixing_matrix"], np.float64), float(np.ravel(d["L"])[0])
     return np.stack([-mix[1] * arm, mix[0] * arm, np.zeros(4)], axis=-1)
-
-
-def hover_rotor_speed(model: str, mass) -> np.ndarray:
-    from crazyflow.dynamics.core import load_fn_params
-    from crazyflow.dynamics.first_principles.dynamics import dynamics
-
-    c = np.ravel(load_fn_params(dynamics, model)["rpm2thrust"])
-    thrust = np.asarray(mass, np.float64) * 9.81 / 4
-    return (-c[1] + np.sqrt(c[1] ** 2 - 4 * c[2] * (c[0] - thrust))) / (2 * c[2])
 
 
 def _chain(p: dict, cs: ControlState, pos, quat, vel, ang_vel_body, setpoint, freq: int):
@@ -151,7 +142,8 @@ class SwarmControl:
     def initial(self, pos: np.ndarray, masses: np.ndarray) -> ControlState:
         """At rest at pos (N, 3), rotors at hover speed for each drone's mass (N,)."""
         n = len(self.models)
-        rpm = np.stack([np.full(4, hover_rotor_speed(m, masses[i])) for i, m in enumerate(self.models)])
+        curves = np.asarray(self.params["dyn"]["rpm2thrust"], np.float64)  # (N, 3)
+        rpm = np.stack([np.full(4, rotor_speed_for(curves[i], masses[i] * 9.81 / 4, np)) for i in range(n)])
         z3 = jnp.zeros((n, 3), jnp.float32)
         return ControlState(ref=jnp.concatenate([jnp.asarray(pos, jnp.float32), z3], -1), pos_err_i=z3,
                             r_int_error=z3, prev_ang_vel=z3, rotor_vel=jnp.asarray(rpm, jnp.float32))

@@ -77,18 +77,24 @@ def to_dict(obj: Any) -> dict:
     return plain(obj)
 
 
-def load_yaml(path: str | Path) -> Scenario:
-    path = Path(path)
+def read_yaml(path: Path, label: str) -> Any:
+    """The YAML document in `path`, or one line naming `label` and what is wrong with it."""
     if not path.is_file():
-        raise SafeSwarmError(f"scenario file {path}: not found")
+        raise SafeSwarmError(f"{label}: not found")
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise SafeSwarmError(f"scenario file {path}: malformed YAML{where}") from None
+        raise SafeSwarmError(f"{label}: malformed YAML{where}") from None
     if data is None:
-        raise SafeSwarmError(f"scenario file {path}: empty")
+        raise SafeSwarmError(f"{label}: empty")
+    return data
+
+
+def load_yaml(path: str | Path) -> Scenario:
+    path = Path(path)
+    data = read_yaml(path, f"scenario file {path}")
     if isinstance(data, dict) and "name" not in data:
         data = {"name": path.stem, **data}
     return from_dict(Scenario, data).validate()

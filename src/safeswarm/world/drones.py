@@ -66,13 +66,17 @@ def make_sim(model: str, dynamics: str, n_worlds: int, n_drones: int, freq: int)
         )
 
 
+def rotor_speed_for(rpm2thrust, thrust, xp=jnp):
+    """Rotor speed (RPM) at which one rotor of thrust curve [k0, k1, k2] gives `thrust` (N)."""
+    c = xp.ravel(xp.asarray(rpm2thrust))
+    return (-c[1] + xp.sqrt(c[1] ** 2 - 4 * c[2] * (c[0] - thrust))) / (2 * c[2])
+
+
 def hover_rotor_speed(params, mass: Array) -> Array | None:
     """Rotor speed (RPM) at which four rotors carry `mass`; None for models without rotors."""
     if not hasattr(params, "rpm2thrust"):
         return None
-    c = jnp.ravel(params.rpm2thrust)
-    thrust = mass * 9.81 / 4
-    return (-c[1] + jnp.sqrt(c[1] ** 2 - 4 * c[2] * (c[0] - thrust))) / (2 * c[2])
+    return rotor_speed_for(params.rpm2thrust, mass * 9.81 / 4)
 
 
 def set_start(data, pos: Array, mass_scale: Array, ctrl_mass: float):
