@@ -1,12 +1,15 @@
 """The ground station without hardware: swarm files, interlocks, the mocap client, and the
 station flying the simulator in real time (--sim) with faults injected.
 
-What is simulated, exactly: the drones and their radio links (`deploy.links.SimSwarm` /
-`SimLink`: the fast simulator stepped in real time; takeoff and land are velocity ramps, an
-emergency stop freezes the drone) and, in the rehearsal, motion capture (`SimMocap`). What is
-real: the station's loops, the interlocks, the observation and filter code, the `motioncapture`
-library (its mock backend, and a connection attempt to a server that does not exist). Not
-exercised: cflib over a radio or a UDP CRTP peer (`CflibLink`).
+What is simulated, exactly: the drones (`deploy.links.SimSwarm`: the fast simulator stepped in
+real time with the firmware's rules for commands; takeoff and land are velocity ramps, an
+emergency stop freezes the drone), their links — either `SimLink` (direct calls) or the real
+cflib stack over its `udp://` link to a simulated Crazyflie speaking CRTP (`crtp_peer.CrtpPeer`)
+— and, in the rehearsal, motion capture (`SimMocap`). What is real: the station's loops, the
+interlocks, the observation and filter code, cflib (connection set-up, parameters, a log block,
+arming, extpos, setpoints, the landing sequence, the watchdog), the `motioncapture` library (its
+mock backend, and a connection attempt to a server that does not exist). Not exercised: a
+Crazyradio and real firmware.
 """
 
 from __future__ import annotations
@@ -144,11 +147,13 @@ def test_overrun_lands_all_and_the_key_stops_all():
 
 
 # -- the station flying the simulator in real time --------------------------------------------
-def _rehearse(tmp_path, text, policy, duration, faults=(), wrap_policy=None):
-    """Fly a rehearsal; `faults` are (seconds after the policy loop starts, callable(station, sim))."""
+def _rehearse(tmp_path, text, policy, duration, faults=(), wrap_policy=None, sim_link="direct", after=None):
+    """Fly a rehearsal; `faults` are (seconds after the policy loop starts, callable(station, sim));
+    `after(station, sim)` runs once the flight is over, before the links close."""
     from safeswarm.deploy.run import prepare
 
-    station, closers, swarm, sim, calls = prepare(_file(tmp_path, text), policy, True, tmp_path / "flight")
+    station, closers, swarm, sim, calls = prepare(_file(tmp_path, text), policy, True, tmp_path / "flight",
+                                                  sim_link=sim_link)
     if wrap_policy:
         station.policy = wrap_policy(station.policy)
     fired = {}
@@ -165,8 +170,9 @@ def _rehearse(tmp_path, text, policy, duration, faults=(), wrap_policy=None):
     th.start()
     try:
         station.take_off()
-        station.fly(duration)
-        time.sleep(2.5)  # the high-level land runs on the drone after the station's last call
+        station.fly(duration)  # until every drone is down with its motors off, or stopped
+        if after:
+            after(station, sim)
     finally:
         for close in reversed(closers):
             close()
@@ -186,7 +192,7 @@ def test_rehearsal_lands_with_the_sequence_in_order_at_the_configured_rates(tmp_
     # and no setpoint after it.
     assert names.index("arm") < names.index("takeoff") < names.index("velocity")
     stop, land = names.index("notify_setpoint_stop"), names.index("land")
-    assert stop < land and "velocity" not in names[stop:]
+    assert stop < land < names.index("stop_motors") and "velocity" not in names[stop:]
     summary = json.loads((tmp_path / "flight" / "flight.json").read_text())
     assert summary["setpoints"][0]["rate_hz"] == pytest.approx(25.0, rel=0.05)
     assert summary["extpos"][0]["rate_hz"] == pytest.approx(100.0, rel=0.1)
@@ -198,6 +204,98 @@ def test_rehearsal_lands_with_the_sequence_in_order_at_the_configured_rates(tmp_
 
     for png in flight_figure(tmp_path / "flight"):
         assert mpimg.imread(png).shape[0] > 100
+
+
+def _rate(times):
+    from safeswarm.deploy.flightlog import interval_stats
+
+    return interval_stats(times, 1.0)["rate_hz"]
+
+
+def test_simulated_firmware_rules():
+    from safeswarm.deploy.links import SETPOINT_CUT_S, SETPOINT_LEVEL_S, WATCHDOG_S, SimSwarm
+    from safeswarm.scenario import load
+
+    sw = SimSwarm(load("single"))  # not started: the rules alone, on a held clock
+    sw.takeoff(0, 1.0, 2.0)
+    assert sw.mode[0] == "idle"  # not armed: no takeoff
+    sw.arm(0)
+    sw.velocity(0, (0.1, 0, 0))
+    assert sw.mode[0] == "idle"  # no setpoint is taken before the takeoff
+    sw.takeoff(0, 1.0, 2.0)
+    sw.velocity(0, (0.1, 0, 0))
+    assert sw.mode[0] == "velocity"
+    sw.land(0, 0.1, 2.0)
+    assert sw.mode[0] == "velocity"  # a land while setpoints are valid is ignored
+    sw.notify_stop(0)
+    sw.land(0, 0.1, 2.0)
+    assert sw.mode[0] == "land"
+    # Setpoints stop: hold still after the level-out time, motors cut after the cut time.
+    sw.mode[0] = "velocity"
+    sw.setpoint_t[0] = time.monotonic() - SETPOINT_LEVEL_S - 0.05
+    assert np.all(sw._velocity()[0] == 0.0) and sw.mode[0] == "velocity"
+    sw._timeouts(sw.setpoint_t[0] + SETPOINT_CUT_S + 0.01)
+    assert sw.mode[0] == "stopped"
+    # A fed watchdog that starves cuts the motors; one never fed does not.
+    sw.mode[0], sw.setpoint_t[0] = "velocity", time.monotonic()
+    sw._timeouts(time.monotonic() + WATCHDOG_S + 0.1)
+    assert sw.mode[0] == "velocity"
+    sw.watchdog(0)
+    sw._timeouts(time.monotonic() + WATCHDOG_S + 0.1)
+    assert sw.mode[0] == "stopped"
+
+
+def test_cflib_over_udp_to_a_simulated_crazyflie_lands_in_order_at_rate(tmp_path):
+    """The real cflib stack end to end: connect, parameters, a log block, arming, extpos,
+    setpoints, the landing sequence, all as CRTP packets over `udp://`, checked where the drone
+    receives them."""
+    seen = {}
+
+    def telemetry(station, sim):
+        link = station.links[0]
+        seen["battery"], seen["estimate"], seen["pos"] = link.battery_v(), link.estimate(), sim.pos[0].copy()
+        # Cut the link: nothing more gets through either way.
+        before, heard = len(sim.peers[0].received), link.alive_at()
+        sim.link_lost[0] = True
+        link.send_velocity_world((0.1, 0.0, 0.0))
+        time.sleep(0.3)
+        seen["after_cut"] = len(sim.peers[0].received) - before
+        seen["heard_after_cut"] = link.alive_at() > heard + 0.01
+
+    station, sim, calls, _ = _rehearse(tmp_path, ONE, "pretrained:single", 20.0, sim_link="crtp", after=telemetry)
+    peer = sim.peers[0]
+    names = peer.names()
+    assert station.state[0].mode == "down" and int(sim.status[0]) == 1  # landed on its pad
+    # Kalman estimator on and reset, before arming; then arm, takeoff, setpoints; notify-stop
+    # strictly before land, and no setpoint after it.
+    assert names.index("param stabilizer.estimator=2") < names.index("arm")
+    assert names.index("param kalman.resetEstimation=1") < names.index("arm")
+    assert names.index("arm") < names.index("takeoff") < names.index("velocity")
+    stop, land = names.index("notify_setpoint_stop"), names.index("land")
+    assert stop < land < names.index("stop_motors") and "velocity" not in names[stop:]
+    assert sim.mode[0] == "idle"  # motors off after the land, not latched like an emergency stop
+    arrived = lambda name: [t for t, n in peer.received if n == name]  # noqa: E731
+    assert _rate(arrived("extpos")) == pytest.approx(100.0, rel=0.1)
+    velocity = arrived("velocity")
+    assert _rate(velocity) == pytest.approx(25.0, rel=0.05)
+    assert np.diff(arrived("watchdog")).max() < 1.0  # fed well inside its timeout
+    # The log block brought the drone's battery and estimate back through cflib.
+    assert seen["battery"] == pytest.approx(4.1, abs=0.01)
+    assert np.abs(seen["estimate"] - seen["pos"]).max() < 0.05
+    assert seen["after_cut"] == 0 and not seen["heard_after_cut"]
+
+
+def test_link_loss_over_cflib_stops_the_drone_within_its_deadline(tmp_path):
+    def cut(st, sim):
+        sim.link_lost[0] = True
+
+    station, sim, calls, fired = _rehearse(tmp_path, ONE, "apf", 3.0, [(1.0, cut)], sim_link="crtp")
+    # The station hears the silence through cflib's telemetry going quiet, and stops the drone;
+    # the drone's own watchdog, starved, cuts its motors too.
+    deadline = fired[cut] + Interlocks().link_timeout_s
+    assert _first(calls, 0, "emergency_stop", fired[cut]) - deadline <= 0.1
+    assert station.state[0].mode == "stopped" and sim.mode[0] == "stopped"
+    assert all(t < fired[cut] + 0.01 for t, _ in sim.peers[0].received)
 
 
 def _first(calls, drone, name, after):

@@ -278,9 +278,10 @@ def cmd_deploy(args: argparse.Namespace) -> int:
     from safeswarm.deploy.run import deploy
 
     out = _out_folder(args.out)
-    folder, station, _ = deploy(args.swarm, args.policy, args.sim, args.duration, out)
+    folder, station, _ = deploy(args.swarm, args.policy, args.sim, args.duration, out, sim_link=args.sim_link)
     summary = json.loads((folder / "flight.json").read_text())
-    print(f"flight log: {folder} ({'simulated rehearsal' if args.sim else 'real flight'})")
+    how = f"simulated rehearsal, {'cflib over udp:// to simulated Crazyflies' if args.sim_link == 'crtp' else 'direct'}"
+    print(f"flight log: {folder} ({how if args.sim else 'real flight'})")
     num = lambda v, fmt: "–" if v is None else format(v, fmt)  # noqa: E731  (NaN is written as null)
     for i, d in enumerate(summary["drones"]):
         sp = summary.get("setpoints", [{}] * len(summary["drones"]))[i]
@@ -482,6 +483,9 @@ def build_parser() -> argparse.ArgumentParser:
     dp.add_argument("--policy", default="pretrained:static", help="pretrained:NAME, a run folder or apf")
     dp.add_argument("--sim", action="store_true", help="rehearse: the same station flying the fast simulator in "
                                                        "real time instead of radios and mocap")
+    dp.add_argument("--sim-link", choices=("direct", "crtp"), default="direct",
+                    help="rehearsal: talk to the simulated drones directly, or through the real cflib stack over "
+                         "udp:// to one simulated Crazyflie (CRTP peer) per drone (default: direct)")
     dp.add_argument("--duration", type=float, default=60.0, help="s of policy flight before every drone lands (default 60)")
     dp.add_argument("--out", default="flight", help="flight log folder (default: flight/)")
     dp.set_defaults(func=cmd_deploy)

@@ -7,11 +7,15 @@ interlocks read (battery, the drone's own position estimate, when it last answer
 is recorded with its time, so the tests can check order and rates.
 
 `SimSwarm` is the rehearsal: the fast simulator (one world of the flight's scenario) stepped in
-real time in its own thread, drones commanded by velocity like the firmware's commander, with
-faults that can be injected: frozen mocap, a lost link, a draining battery, a drifting estimate.
-What it does not model: the radio's latency and loss, the firmware's high-level planner (a
-takeoff or land here is a velocity ramp), and an emergency stop (a real drone falls; here it
-freezes where it is).
+real time in its own thread, and the firmware's rules for what a command does (`arm`, `takeoff`,
+`velocity`, `notify_stop`, `land`, `stop_motors`, `emergency_stop`, `watchdog`): velocity setpoints only once
+flying; a high-level land ignored while low-level setpoints are valid; 0.5 s without a setpoint
+→ hover in place, 2 s → motors cut; an emergency-stop watchdog that, once fed, cuts the motors
+when it goes 1 s unfed. Faults can be injected: frozen mocap, a lost link, a draining battery,
+a drifting estimate. Two ways in: `SimLink` calls those rules directly; `crtp_peer.CrtpPeer`
+decodes them from CRTP packets that the real cflib sends over its `udp://` link. What it does
+not model: the radio's latency and loss, the firmware's high-level planner (a takeoff or land
+here is a velocity ramp), and an emergency stop (a real drone falls; here it freezes where it is).
 """
 
 from __future__ import annotations
@@ -24,6 +28,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from safeswarm.errors import SafeSwarmError
+
+SETPOINT_LEVEL_S = 0.5  # firmware: this long without a setpoint, it levels out (here: holds still)
+SETPOINT_CUT_S = 2.0  # and this long, the motors are cut
+WATCHDOG_S = 1.0  # the emergency-stop watchdog, once fed, cuts the motors after this long unfed
 
 
 class CallLog:
@@ -69,6 +77,10 @@ class SimSwarm:
         self.battery = np.full(self.n, 4.1)
         self.drain_v_per_s = 0.0
         self.estimate_offset = np.zeros((self.n, 3))
+        self.peers = []  # the CRTP peers speaking for these drones, if the rehearsal uses them
+        self.armed = np.zeros(self.n, bool)
+        self.setpoint_t = np.full(self.n, np.inf)  # when the last low-level setpoint came
+        self.watchdog_t = np.full(self.n, np.inf)  # when the watchdog was last fed (inf: never)
         self._step = jax.jit(self.world.step)
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name="sim-swarm", daemon=True)
@@ -88,11 +100,63 @@ class SimSwarm:
         if self.thread.is_alive():
             self.thread.join(timeout=2)
 
+    # -- the firmware's rules (the caller holds no lock) ----------------------------------------
+    def arm(self, i: int):
+        with self.lock:
+            self.armed[i] = True
+
+    def takeoff(self, i: int, height: float, duration: float):
+        with self.lock:
+            if self.armed[i] and self.mode[i] in ("idle", "takeoff", "hover_hl"):
+                self.mode[i], self.target_z[i], self.ramp[i] = "takeoff", height, duration
+
+    def velocity(self, i: int, v):
+        with self.lock:
+            if self.mode[i] in ("takeoff", "velocity", "hover_hl"):
+                self.mode[i] = "velocity"
+                self.cmd[i] = np.asarray(v, float)
+                self.setpoint_t[i] = time.monotonic()
+
+    def notify_stop(self, i: int):
+        with self.lock:
+            if self.mode[i] == "velocity":
+                self.mode[i] = "hover_hl"
+
+    def land(self, i: int, height: float, duration: float):
+        with self.lock:
+            # The firmware ignores a land while low-level setpoints are valid: so does this.
+            if self.mode[i] in ("hover_hl", "takeoff"):
+                self.mode[i], self.target_z[i], self.ramp[i] = "land", height, duration
+
+    def emergency_stop(self, i: int):
+        with self.lock:
+            self.mode[i] = "stopped"
+
+    def stop_motors(self, i: int):
+        """The high-level stop: motors off, not latched (the drone may take off again)."""
+        with self.lock:
+            if self.mode[i] != "stopped":
+                self.mode[i] = "idle"
+
+    def watchdog(self, i: int):
+        with self.lock:
+            self.watchdog_t[i] = time.monotonic()
+
+    def _timeouts(self, now: float):
+        """The firmware's own safety nets, with the lock held."""
+        for i, m in enumerate(self.mode):
+            if m not in ("idle", "stopped") and now - self.watchdog_t[i] > WATCHDOG_S:
+                self.mode[i] = "stopped"
+            elif m == "velocity" and now - self.setpoint_t[i] > SETPOINT_CUT_S:
+                self.mode[i] = "stopped"
+
     def _velocity(self) -> np.ndarray:
         v = np.zeros((self.n, 3))
+        now = time.monotonic()
         for i, m in enumerate(self.mode):
             if m == "velocity":
-                v[i] = self.cmd[i]
+                # A setpoint older than the level-out time: the firmware holds still.
+                v[i] = self.cmd[i] if now - self.setpoint_t[i] <= SETPOINT_LEVEL_S else 0.0
             elif m in ("takeoff", "land"):
                 dz = self.target_z[i] - self.pos[i, 2]
                 v[i, 2] = np.clip(dz / max(self.ramp[i], 0.2) * 2.0, -0.5, 0.5)
@@ -102,6 +166,7 @@ class SimSwarm:
         next_t = time.monotonic()
         while not self._stop.is_set():
             with self.lock:
+                self._timeouts(time.monotonic())
                 v = self._velocity()
                 frozen = np.array([m in ("idle", "stopped") for m in self.mode])
             s = self.s
@@ -133,7 +198,6 @@ class SimLink:
     def __init__(self, swarm: SimSwarm, index: int, uri: str):
         self.swarm, self.i, self.uri = swarm, index, uri
         self.log = swarm.log
-        self.armed = False
         self.last_packet = time.monotonic()
 
     def _call(self, name: str):
@@ -148,47 +212,38 @@ class SimLink:
 
     def arm(self):
         if self._call("arm"):
-            self.armed = True
+            self.swarm.arm(self.i)
 
     def takeoff(self, height: float, duration: float):
         if self._call("takeoff"):
-            with self.swarm.lock:
-                self.swarm.mode[self.i] = "takeoff"
-                self.swarm.target_z[self.i] = height
-                self.swarm.ramp[self.i] = duration
+            self.swarm.takeoff(self.i, height, duration)
 
     def send_velocity_world(self, v):
         if self._call("velocity"):
-            with self.swarm.lock:
-                if self.swarm.mode[self.i] in ("takeoff", "velocity"):
-                    self.swarm.mode[self.i] = "velocity"
-                    self.swarm.cmd[self.i] = np.asarray(v, float)
+            self.swarm.velocity(self.i, v)
 
     def send_extpos(self, p):
         self._call("extpos")
 
     def notify_setpoint_stop(self):
         if self._call("notify_setpoint_stop"):
-            with self.swarm.lock:
-                if self.swarm.mode[self.i] == "velocity":
-                    self.swarm.mode[self.i] = "hover_hl"
+            self.swarm.notify_stop(self.i)
 
     def land(self, height: float, duration: float):
         if self._call("land"):
-            with self.swarm.lock:
-                # The firmware ignores a land while low-level setpoints are valid: so does this.
-                if self.swarm.mode[self.i] in ("hover_hl", "takeoff"):
-                    self.swarm.mode[self.i] = "land"
-                    self.swarm.target_z[self.i] = height
-                    self.swarm.ramp[self.i] = duration
+            self.swarm.land(self.i, height, duration)
 
     def emergency_stop(self):
         if self._call("emergency_stop"):
-            with self.swarm.lock:
-                self.swarm.mode[self.i] = "stopped"
+            self.swarm.emergency_stop(self.i)
+
+    def stop_motors(self):
+        if self._call("stop_motors"):
+            self.swarm.stop_motors(self.i)
 
     def watchdog(self):
-        self._call("watchdog")
+        if self._call("watchdog"):
+            self.swarm.watchdog(self.i)
 
     # -- telemetry ----------------------------------------------------------------------------
     def battery_v(self) -> float:
@@ -205,13 +260,15 @@ class SimLink:
 
 
 class CflibLink:
-    """A real Crazyflie over cflib (radio, USB or a UDP peer). Not exercised here without one."""
+    """A Crazyflie over cflib: radio, USB, or a UDP peer. Over `udp://` to `crtp_peer.CrtpPeer`
+    every call here is exercised in the tests; over a Crazyradio it has not flown here."""
 
-    def __init__(self, uri: str, index: int, log: CallLog, cache: str = "./cache"):
+    def __init__(self, uri: str, index: int, log: CallLog, cache: str | None = None):
         import cflib.crtp
         from cflib.crazyflie import Crazyflie
 
-        cflib.crtp.init_drivers()
+        if not cflib.crtp.CLASSES:  # each call would add every driver once more
+            cflib.crtp.init_drivers()
         self.uri, self.i, self.log = uri, index, log
         self.cf = Crazyflie(rw_cache=cache)
         self._battery = float("nan")
@@ -272,6 +329,10 @@ class CflibLink:
     def emergency_stop(self):
         self.log.add(self.i, "emergency_stop")
         self.cf.supervisor.send_emergency_stop()
+
+    def stop_motors(self):
+        self.log.add(self.i, "stop_motors")
+        self.cf.high_level_commander.stop()
 
     def watchdog(self):
         self.cf.supervisor.send_emergency_stop_watchdog()

@@ -36,8 +36,16 @@ def _operator_key(station):
         threading.Thread(target=read, name="operator-key", daemon=True).start()
 
 
-def prepare(swarm_path, policy: str, sim: bool, out: Path, calls=None):
-    """Everything up to arming: (station, closers, swarm, sim) or one clear error."""
+SIM_LINKS = ("direct", "crtp")
+
+
+def prepare(swarm_path, policy: str, sim: bool, out: Path, calls=None, sim_link: str = "direct"):
+    """Everything up to arming: (station, closers, swarm, sim) or one clear error.
+
+    In a rehearsal (`sim`) the station talks to the simulated drones either directly
+    (`SimLink`) or, with `sim_link="crtp"`, through the real cflib stack over `udp://` to one
+    simulated Crazyflie per drone (`crtp_peer.CrtpPeer`), so the code that would fly the real
+    drones is the code that flies the rehearsal."""
     from safeswarm.deploy.flightlog import FlightLog
     from safeswarm.deploy.links import CallLog, CflibLink, SimLink, SimSwarm
     from safeswarm.deploy.mocap import MotionCaptureThread, SimMocap
@@ -55,10 +63,20 @@ def prepare(swarm_path, policy: str, sim: bool, out: Path, calls=None):
     policy_fn = _station_policy(policy, mirror.env)  # a wrong policy file stops here
     calls = calls or CallLog()
     closers = []
-    sim_swarm = None
+    sim_swarm, links = None, None
+    if sim_link not in SIM_LINKS:
+        raise SafeSwarmError(f"--sim-link {sim_link!r}: unknown; known: {', '.join(SIM_LINKS)}")
+    uris = [d.uri for d in swarm.drones]
     if sim:
         sim_swarm = SimSwarm(sc, calls)
         links = [SimLink(sim_swarm, i, d.uri) for i, d in enumerate(swarm.drones)]
+        if sim_link == "crtp":
+            from safeswarm.deploy.crtp_peer import peers_for
+
+            peers = peers_for(sim_swarm)
+            closers.extend(p.close for p in peers)
+            uris, links = [p.uri for p in peers], None
+            sim_swarm.peers = peers
         mocap = SimMocap(sim_swarm, [d.body for d in swarm.drones], [d.pad for d in swarm.drones], swarm.extpos_hz)
         sim_swarm.start()
         closers.append(sim_swarm.close)
@@ -75,12 +93,14 @@ def prepare(swarm_path, policy: str, sim: bool, out: Path, calls=None):
                                  f"(it sees: {', '.join(sorted(mocap.poses.names())) or 'none'}; motors not armed)")
         if d.pad and mocap.poses.get(d.pad) is None:
             raise SafeSwarmError(f"drones[{i}].pad: mocap has no rigid body {d.pad!r} (motors not armed)")
-    if not sim:
-        links = [CflibLink(d.uri, i, calls) for i, d in enumerate(swarm.drones)]
+    if links is None or not sim:
+        cache = Path(out) / "cflib-cache"  # cflib keeps each drone's tables of contents here
+        cache.mkdir(parents=True, exist_ok=True)
+        links = [CflibLink(uri, i, calls, cache=str(cache)) for i, uri in enumerate(uris)]
         for link in links:
             link.connect(timeout_s=swarm.mocap.timeout_s)
             closers.append(link.close)
-    meta = {"swarm": str(swarm_path), "policy": policy, "sim": sim, "scenario": sc.name,
+    meta = {"swarm": str(swarm_path), "policy": policy, "sim": sim, "sim_link": sim_link if sim else None, "scenario": sc.name,
             "policy_hz": swarm.policy_hz, "extpos_hz": swarm.extpos_hz, "pad_radius": sc.pads.radius,
             "pad_height": sc.pads.height, "geofence": [list(swarm.geofence.low), list(swarm.geofence.high)],
             "obstacles": {"cyl": [list(c) for c in sc.obstacles.fixed_cylinders],
@@ -89,14 +109,14 @@ def prepare(swarm_path, policy: str, sim: bool, out: Path, calls=None):
     return station, closers, swarm, sim_swarm, calls
 
 
-def deploy(swarm_path, policy: str, sim: bool, duration_s: float, out: Path, operator_key: bool = True):
-    station, closers, swarm, sim_swarm, calls = prepare(swarm_path, policy, sim, out)
+def deploy(swarm_path, policy: str, sim: bool, duration_s: float, out: Path, operator_key: bool = True,
+           sim_link: str = "direct"):
+    station, closers, swarm, sim_swarm, calls = prepare(swarm_path, policy, sim, out, sim_link=sim_link)
     try:
         if operator_key:
             _operator_key(station)
         station.take_off()
         station.fly(duration_s)
-        time.sleep(2.5 if sim else 3.0)  # the high-level land runs on board
     finally:
         for close in reversed(closers):
             close()

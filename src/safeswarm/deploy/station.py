@@ -6,7 +6,9 @@ The policy loop (`policy_hz`) reads mocap, asks the interlocks, builds every fly
 observation with the simulator's own code (`Mirror`), runs the policy (numpy) and the safety
 filter (its numpy twin), and streams world-frame velocity setpoints. A drone whose bottom is
 within `landing_height` of its pad's top (over the pad) gets the landing sequence:
-notify-setpoint-stop, then the high-level land. Every iteration is logged (`FlightLog`).
+notify-setpoint-stop, then the high-level land, and once that has run its course, motors off.
+Landing drones stay under the interlocks until then (a lost link stops one). Every iteration is
+logged (`FlightLog`).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from safeswarm.deploy.supervisor import STOP, View, check
 from safeswarm.world.world import FLYING, LANDED
 
 FLY, LANDING, DOWN, STOPPED = "flying", "landing", "down", "stopped"
+LAND_S = 2.0  # s the high-level land takes to come down to the pad's top
 
 
 @dataclass
@@ -33,6 +36,8 @@ class DroneState:
     command: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the last setpoint sent
     touchdown_t: float = float("nan")
     touchdown_error: float = float("nan")
+    land_t: float = float("inf")  # when the high-level land was sent
+    motors_off: bool = False  # the land has run its course and the motors were turned off
 
 
 class GroundStation:
@@ -90,12 +95,22 @@ class GroundStation:
         if st.mode in (LANDING, DOWN, STOPPED):
             return
         self.links[i].notify_setpoint_stop()  # before the land, or the firmware ignores it
-        self.links[i].land(self.pad_top, 2.0)
+        self.links[i].land(self.pad_top, LAND_S)
         st.mode = DOWN if cause == "touchdown" else LANDING
+        st.land_t = now
         self.log.event(now, i, "land", cause)
 
+    def _finish_landings(self, now: float):
+        """A land that has run its course: motors off (the firmware would hover at the land's
+        height otherwise), and a drone that was landing is down."""
+        for i, st in enumerate(self.state):
+            if st.mode in (LANDING, DOWN) and not st.motors_off and now - st.land_t >= LAND_S + 0.5:
+                self.links[i].stop_motors()
+                st.motors_off = True
+                st.mode = DOWN
+
     def _stop_drone(self, i: int, cause: str, now: float):
-        if self.state[i].mode == STOPPED:
+        if self.state[i].mode == STOPPED or self.state[i].motors_off:
             return
         self.links[i].emergency_stop()
         self.state[i].mode = STOPPED
@@ -138,7 +153,9 @@ class GroundStation:
         late = 0.0
         self.log.start(start)
         try:
-            while time.monotonic() - start < duration_s:
+            # The flight time, then as long as a land takes; a land that cannot finish (its
+            # drone never answers) ends with the loop.
+            while time.monotonic() - start < duration_s + LAND_S + 1.0:
                 now = time.monotonic()
                 pos, quat, mocap_t = self._drones(now)
                 pads = self._pads()
@@ -147,8 +164,13 @@ class GroundStation:
                             battery_v=np.array([l.battery_v() for l in self.links], float),
                             link_time=np.array([l.alive_at() for l in self.links], float),
                             loop_late=late, emergency=self.emergency.is_set())
+                # Landing drones are still watched: a stop (link lost, the key) overrides a land.
                 for trig in check(view, il, sw.geofence.low, sw.geofence.high):
                     (self._stop_drone if trig.action == STOP else self._land)(trig.drone, trig.cause, now)
+                if now - start >= duration_s:
+                    for i in range(self.n):
+                        self._land(i, "flight time over", now)
+                self._finish_landings(now)
                 # Touch-down: the drone's bottom at its pad's top, over the pad.
                 for i, st in enumerate(self.state):
                     bottom = pos[i, 2] - self.sc.drones.height / 2
@@ -175,7 +197,7 @@ class GroundStation:
                         self.links[i].send_velocity_world(u[i])
                         self.state[i].command = u[i].copy()
                 self.log.tick(now, pos, pads, u_nom, u, changed, [st.mode for st in self.state])
-                if all(st.mode in (DOWN, STOPPED, LANDING) for st in self.state):
+                if all(st.mode == STOPPED or st.motors_off for st in self.state):
                     break
                 deadline += period
                 sleep = deadline - time.monotonic()
@@ -184,9 +206,6 @@ class GroundStation:
                     late = 0.0
                 else:
                     late = -sleep
-            else:
-                for i in range(self.n):
-                    self._land(i, "flight time over", time.monotonic())
         finally:
             self._stop.set()
             extpos.join(timeout=1)

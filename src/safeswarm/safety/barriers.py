@@ -24,7 +24,8 @@ way, so its neighbour takes it all, with its velocity (a landed drone rides its 
 Walls, floor and ceiling are axis-aligned barriers, exactly representable as bounds on u: they
 tighten the speed box instead of adding rows (u_z ≥ −γ(z − z_min)/dt, …). Given the drone's own
 pad, the floor is landing-aware: over the pad (its centre a little inside the rim) the drone may
-come down onto the pad's top, away from it its bottom keeps `approach_clearance` above the pad's
+come down onto the pad's top (the bound sits `touchdown_depth` under it, so touchdown comes in
+finite time), away from it its bottom keeps `approach_clearance` above the pad's
 top (and the floor margin above the floor), with a linear ramp of `approach_ramp` between, so a
 drone cannot glide at pad height into its own pad's side; z_min is taken at the drone's
 position now (the ramp's horizontal slope is not a row of the QP).
@@ -75,6 +76,12 @@ class SafetyConfig:
     approach_inset: float = 0.03
     """m inside the pad's rim where the ramp ends: at the rim the floor is already 2 cm above the
     pad's top, so a drone whose centre is off the pad cannot come down onto it (a hard landing)."""
+    touchdown_depth: float = 0.05
+    """m below its own pad's top the floor sits over the pad. A barrier nears its bound only
+    exponentially (at α × the height left), so a floor at the pad's top made the last
+    centimetres take seconds — long enough for a moving pad to slide out from under the drone.
+    A bound below the top lets the drone touch down in finite time, at most α × (depth +
+    touching tolerance) fast (about 0.1 m/s at the defaults), far under the touchdown speed."""
     escape_gain: float = 1.0
     """How much of a command pressing into a solid within `escape_band` of its safety radius is
     turned along the solid's side (0: none) — the way out of the barrier's deadlock."""
@@ -189,7 +196,11 @@ def floor_height(xp, cfg: SafetyConfig, pos, drone_radius: float, pad=None, pad_
     dist = xp.sqrt(xp.sum((pos[..., :2] - pad[..., :2]) ** 2, axis=-1))
     away = xp.clip((dist - (pad_radius - cfg.approach_inset)) / max(cfg.approach_ramp, 1e-6), 0.0, 1.0)
     far = xp.maximum(floor, top + cfg.approach_clearance)
-    return top + away * (far - top)
+    # The dip under the pad's top is deepest at the centre and gone where the ramp starts: the
+    # better centred, the sooner the touchdown (a funnel), and the rim keeps its clearance.
+    inner = pad_radius - cfg.approach_inset
+    dip = cfg.touchdown_depth * xp.clip(1.0 - dist / max(inner, 1e-6), 0.0, 1.0)
+    return top + away * (far - top) - dip
 
 
 def bounds(xp, cfg: SafetyConfig, dt: float, pos, alpha, half_size, ceiling: float, drone_half_height: float,
