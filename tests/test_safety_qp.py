@@ -6,6 +6,7 @@ import cvxpy as cp
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -161,3 +162,41 @@ def test_discrete_barrier_holds_after_one_step(cx, cy, radius, top, px, py, pz, 
     h1 = float(np.sum(d1.astype(np.float64) ** 2) - (r + cfg.margin) ** 2)
     gamma = min(alpha[0] * dt, 1.0)
     assert h1 >= (1 - gamma) * float(h[0]) - 1e-5
+
+
+# -- the landing-aware floor ------------------------------------------------------------------
+def test_landing_floor_dips_over_the_centre_keeps_the_rim_and_clears_the_pad_away():
+    from safeswarm.safety.barriers import floor_height
+
+    cfg = SafetyConfig()
+    pad, r = np.array([1.0, 2.0, 0.1], np.float32), 0.15
+    at = lambda d: float(floor_height(np, cfg, np.array([1.0 + d, 2.0, 0.5], np.float32), 0.06, pad, r))  # noqa: E731
+    inner = r - cfg.approach_inset
+    assert at(0.0) == pytest.approx(0.1 - cfg.touchdown_depth, abs=1e-6)  # below the top: touchdown in finite time
+    assert at(inner / 2) == pytest.approx(0.1 - cfg.touchdown_depth / 2, abs=1e-6)  # the better centred, the lower
+    assert at(inner) == pytest.approx(0.1, abs=1e-6)
+    assert at(r) > 0.1 + 0.01  # at the rim the drone's bottom stays clear of the pad's top
+    assert at(inner + cfg.approach_ramp + 0.5) == pytest.approx(0.1 + cfg.approach_clearance, abs=1e-6)
+    assert float(floor_height(np, cfg, np.zeros(3, np.float32), 0.06)) == pytest.approx(cfg.margin)  # no pad
+
+
+def test_a_pad_moving_away_lifts_the_drone_with_its_floor():
+    """A drone resting on its floor near the rim of a pad that slides away: the floor rises
+    under it within the step, and the bound keeps the barrier on the step (h⁺ ≥ (1 − γ)h), not
+    only on the floor where it is now."""
+    from safeswarm.safety.barriers import bounds, floor_height
+
+    cfg, dt = SafetyConfig(), 0.04
+    pad, pad_vel = np.array([0.0, 0.0, 0.1], np.float32), np.array([-0.3, 0.0, 0.0], np.float32)
+    floor = float(floor_height(np, cfg, np.array([0.14, 0.0, 0.0], np.float32), 0.06, pad, 0.15))
+    pos = np.array([0.14, 0.0, floor + 0.0125], np.float32)  # bottom (half height 12.5 mm) on the floor
+    alpha = cfg.alphas()
+    now = floor_height(np, cfg, pos, 0.06, pad, 0.15)
+    nxt = floor_height(np, cfg, pos, 0.06, pad + dt * pad_vel, 0.15)
+    assert nxt > now  # the ramp moves under the drone
+    box = lambda fn: bounds(np, cfg, dt, pos, alpha, (4.0, 4.0), 3.0, 0.0125, 1.0, floor=now, floor_next=fn)  # noqa: E731
+    lo_static, _ = box(None)
+    lo_moving, _ = box(nxt)
+    assert lo_static[2] == pytest.approx(0.0, abs=1e-6)  # blind to the motion: it may stay put
+    assert lo_moving[2] == pytest.approx((nxt - now) / dt, rel=1e-5)  # keeps up with the rise
+    assert lo_moving[2] > 0

@@ -263,11 +263,18 @@ def cmd_train(args: argparse.Namespace) -> int:
         overrides["init_actor"] = str(policy_folder(args.init_actor))
     cfg = replace(cfg, **overrides).validate()
     out = Path(args.out or f"runs/{sc.name}-{cfg.algo}-{args.safety}-s{cfg.seed}")
-    history = train(sc, cfg, _safety(args.safety), out, progress=not args.quiet)
-    if history:
-        last = history[-1]
+    if cfg.algo in ("ppo", "td3"):
+        from safeswarm.train.baselines import check_single_agent, train_single_agent
+
+        check_single_agent(sc, cfg)
+        history = train_single_agent(sc, cfg, _safety(args.safety), out, progress=not args.quiet)
+    else:
+        history = train(sc, cfg, _safety(args.safety), out, progress=not args.quiet)
+    scored = [h for h in history if "success_rate" in h]
+    if scored:
+        last = scored[-1]
         print(f"{out}: update {last['update']}, success {last['success_rate']:.1%}, "
-              f"collisions {last['collision_rate']:.1%}, reward {last['reward']:.4f}")
+              f"collisions {last['collision_rate']:.1%}")
     print(f"policy: {out / 'policy.json'} (evaluate with --policy {out})")
     return 0
 
@@ -401,7 +408,10 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Train in a run folder: config.json, metrics.jsonl, atomic checkpoints "
                                     "(plain arrays + JSON), policy.json. Run the same command again to resume.")
     tr.add_argument("--scenario", **SCENARIO_ARG)
-    tr.add_argument("--algo", choices=["mappo", "ippo"], default="mappo", help="(default: mappo)")
+    tr.add_argument("--algo", choices=["mappo", "ippo", "ppo", "td3"], default="mappo",
+                    help="mappo (centralised critic), ippo (local critic), or the single-agent baselines ppo and "
+                         "td3 (rejax's; one-drone scenarios such as obstacles; an update is worlds x rollout "
+                         "steps) (default: mappo)")
     tr.add_argument("--safety", **SAFETY_ARG)
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--out", help="run folder (default: runs/SCENARIO-ALGO-SAFETY-sSEED)")

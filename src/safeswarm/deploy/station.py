@@ -25,6 +25,17 @@ from safeswarm.deploy.supervisor import STOP, View, check
 from safeswarm.world.world import FLYING, LANDED
 
 FLY, LANDING, DOWN, STOPPED = "flying", "landing", "down", "stopped"
+
+
+def _track(history: list, t: float, p: np.ndarray, span: float) -> np.ndarray:
+    """Velocity over the last `span` seconds of mocap frames (single-frame differences are
+    noisy); `history` holds recent (time, position) and is updated in place."""
+    if not history or t > history[-1][0]:
+        history.append((t, p.copy()))
+    while len(history) > 2 and history[1][0] <= t - span:
+        history.pop(0)
+    (t0, p0), (t1, p1) = history[0], history[-1]
+    return (p1 - p0) / (t1 - t0) if t1 > t0 else np.zeros(3)
 LAND_S = 2.0  # s the high-level land takes to come down to the pad's top
 
 
@@ -55,6 +66,7 @@ class GroundStation:
         self._stop = threading.Event()
         self.pad_top = scenario.pads.height
         self.fixed_pads = [np.array([*d.pad_pose, self.pad_top]) if d.pad_pose else None for d in swarm.drones]
+        self.pad_history = [[] for _ in range(self.n)]
         # Compile the observation program and touch the policy now: a first iteration that
         # compiles would overrun the loop's deadline (and the interlock would land everyone).
         z = np.zeros((self.n, 3))
@@ -62,15 +74,20 @@ class GroundStation:
         self.policy(obs)
 
     # -- what the station knows ---------------------------------------------------------------
-    def _pads(self) -> np.ndarray:
-        out = np.zeros((self.n, 3))
+    def _pads(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each drone's pad's top centre and its velocity (mocap-tracked pads may move)."""
+        out, vel = np.zeros((self.n, 3)), np.zeros((self.n, 3))
         for i, d in enumerate(self.swarm.drones):
             if self.fixed_pads[i] is not None:
                 out[i] = self.fixed_pads[i]
-            else:
-                p = self.mocap.poses.get(d.pad)
-                out[i] = (np.nan, np.nan, np.nan) if p is None else (p[0][0], p[0][1], self.pad_top)
-        return out
+                continue
+            p = self.mocap.poses.get(d.pad)
+            if p is None:
+                out[i] = np.nan
+                continue
+            out[i] = (p[0][0], p[0][1], self.pad_top)
+            vel[i] = _track(self.pad_history[i], p[2], p[0], 1.0 / self.swarm.policy_hz) * (1.0, 1.0, 0.0)
+        return out, vel
 
     def _drones(self, now: float):
         pos, quat, t = np.zeros((self.n, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (self.n, 1)), np.full(self.n, -np.inf)
@@ -78,15 +95,7 @@ class GroundStation:
             p = self.mocap.poses.get(d.body)
             if p is not None:
                 pos[i], quat[i], t[i] = p
-                st = self.state[i]
-                if not st.history or p[2] > st.history[-1][0]:
-                    st.history.append((p[2], p[0].copy()))
-                # Velocity over the last policy period: single-frame mocap differences are noisy.
-                span = 1.0 / self.swarm.policy_hz
-                while len(st.history) > 2 and st.history[1][0] <= p[2] - span:
-                    st.history.pop(0)
-                (t0, p0), (t1, p1) = st.history[0], st.history[-1]
-                st.vel = (p1 - p0) / (t1 - t0) if t1 > t0 else np.zeros(3)
+                self.state[i].vel = _track(self.state[i].history, p[2], p[0], 1.0 / self.swarm.policy_hz)
         return pos, quat, t
 
     # -- sequences ------------------------------------------------------------------------------
@@ -158,7 +167,7 @@ class GroundStation:
             while time.monotonic() - start < duration_s + LAND_S + 1.0:
                 now = time.monotonic()
                 pos, quat, mocap_t = self._drones(now)
-                pads = self._pads()
+                pads, pad_vel = self._pads()
                 view = View(now=now, mocap_time=mocap_t, mocap_pos=pos,
                             estimate_pos=np.stack([np.asarray(l.estimate(), float) for l in self.links]),
                             battery_v=np.array([l.battery_v() for l in self.links], float),
@@ -185,13 +194,13 @@ class GroundStation:
                 changed = np.zeros(self.n, bool)
                 if flying.any():
                     status = np.where(flying, FLYING, LANDED)
-                    obs, solids, drones = self.mirror.perceive(pos, vel, quat, pads, np.zeros((self.n, 3)), status)
+                    obs, solids, drones = self.mirror.perceive(pos, vel, quat, pads, pad_vel, status)
                     u_nom, alpha = self.policy(obs)
                     f = filter_velocity(np, self.safety, self.limits, pos.astype(np.float32), u_nom.astype(np.float32),
                                         Sensed(*(np.asarray(x) for x in solids)),
                                         Sensed(*(np.asarray(x) for x in drones)),
                                         u_ref=np.stack([st.command for st in self.state]).astype(np.float32),
-                                        pad=pads.astype(np.float32))
+                                        pad=pads.astype(np.float32), pad_vel=pad_vel.astype(np.float32))
                     u, changed = np.asarray(f.u, float), np.asarray(f.changed)
                     for i in np.flatnonzero(flying):
                         self.links[i].send_velocity_world(u[i])

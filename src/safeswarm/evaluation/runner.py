@@ -21,8 +21,8 @@ def episode_keys(seed: int, start: int, count: int) -> jax.Array:
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(start, start + count))
 
 
-@partial(jax.jit, static_argnums=(0, 1))
-def _run_batch(env: LandingEnv, policy: Policy, keys: jax.Array) -> EpisodeMetrics:
+def _rollout(env: LandingEnv, act, keys: jax.Array) -> EpisodeMetrics:
+    """Whole episodes from `keys`, `act(key, obs)` choosing every action."""
     s, obs = env.reset_from(keys)
     act_key = jax.random.fold_in(keys[0], 1)
 
@@ -32,7 +32,7 @@ def _run_batch(env: LandingEnv, policy: Policy, keys: jax.Array) -> EpisodeMetri
 
     def body(carry):
         s, obs, done, t, _ = carry
-        action = policy(jax.random.fold_in(act_key, t), obs.local)
+        action = act(jax.random.fold_in(act_key, t), obs.local)
         s, obs, _, step_done, info = env.step_once(s, action)
         return s, obs, done | step_done, t + 1, info.final
 
@@ -41,14 +41,27 @@ def _run_batch(env: LandingEnv, policy: Policy, keys: jax.Array) -> EpisodeMetri
     return jax.lax.while_loop(cond, body, carry)[4]
 
 
+@partial(jax.jit, static_argnums=(0, 1))
+def _run_batch(env: LandingEnv, policy: Policy, keys: jax.Array) -> EpisodeMetrics:
+    return _rollout(env, policy, keys)
+
+
+@partial(jax.jit, static_argnums=(0, 1))
+def _run_batch_with(env: LandingEnv, policy, params, keys: jax.Array) -> EpisodeMetrics:
+    return _rollout(env, lambda key, obs: policy(params, key, obs), keys)
+
+
 def run_episodes(env: LandingEnv, policy: Policy, episodes: int, seed: int,
-                 progress: bool = True) -> dict[str, np.ndarray]:
-    """Metrics of `episodes` episodes as numpy arrays with a leading episode axis."""
+                 progress: bool = True, params=None) -> dict[str, np.ndarray]:
+    """Metrics of `episodes` episodes as numpy arrays with a leading episode axis. With
+    `params`, the policy is `policy(params, key, obs)` and `params` a traced argument: a
+    learner's changing parameters do not recompile the episodes."""
+    run = _run_batch if params is None else lambda e, p, k: _run_batch_with(e, p, params, k)  # noqa: E731
     chunks = []
     with tqdm(total=episodes, unit="ep", disable=not progress, desc="episodes", leave=False) as bar:
         for start in range(0, episodes, env.n_worlds):
             keys = episode_keys(seed, start, env.n_worlds)
-            m = jax.device_get(_run_batch(env, policy, keys))
+            m = jax.device_get(run(env, policy, keys))
             take = min(env.n_worlds, episodes - start)
             chunks.append(jax.tree.map(lambda x: np.asarray(x)[:take], m))
             bar.update(take)

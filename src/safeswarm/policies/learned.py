@@ -1,6 +1,7 @@
 """A trained policy from its run folder (`policy.json` and the arrays it names), as a plain function.
 
-Deterministic: the actor's mean velocity, squashed to the speed limit. The file is checked
+Deterministic: the actor's mean velocity, squashed to the speed limit (tanh; a policy whose
+metadata says `squash: clip` — rejax's PPO — is clipped to it instead). The file is checked
 against the environment it is asked to fly: a policy trained for another observation layout is
 refused with one line, not run on the wrong inputs.
 """
@@ -20,6 +21,9 @@ from safeswarm.train.networks import ACTOR_INPUT, Actor, actor_input, actor_inpu
 from safeswarm.train.normalize import RunningStats
 
 
+SQUASH = ("tanh", "clip")
+
+
 def _actor(meta: dict) -> Actor:
     return Actor(tuple(meta["hidden"]), extra=N_GAINS if meta["barriernet"] else 0)
 
@@ -35,6 +39,8 @@ def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
         raise SafeSwarmError(f"--policy {folder}: trained on observations of size {meta.get('obs_size')} "
                              f"(k_obstacles {meta.get('k_obstacles')}, k_drones {meta.get('k_drones')}); "
                              f"scenario {env.scenario.name} gives {env.obs_size}")
+    if meta.get("squash", "tanh") not in SQUASH:
+        raise SafeSwarmError(f"--policy {folder}: unknown output squash {meta.get('squash')!r}")
     if meta.get("actor_input") != ACTOR_INPUT:
         raise SafeSwarmError(f"--policy {folder}: its actor reads {meta.get('actor_input', 'an older input')!r}, "
                              f"this version feeds {ACTOR_INPUT!r}; retrain it")
@@ -49,9 +55,11 @@ def load_policy(folder: str | Path, env: LandingEnv):
     actor = _actor(meta)
     scale = float(meta["max_speed"])
 
+    clip = meta.get("squash", "tanh") == "clip"
+
     def act(key, obs):
         mean, _, _ = actor.apply(tree["actor"], actor_input(tree["obs_stats"], obs))
-        return scale * jnp.tanh(mean)
+        return jnp.clip(mean, -scale, scale) if clip else scale * jnp.tanh(mean)
 
     return act
 
@@ -72,6 +80,7 @@ def numpy_policy(folder: str | Path, env: LandingEnv):
     mean, std = np.asarray(stats.mean, np.float64), np.sqrt(np.asarray(stats.var, np.float64) + 1e-8)
     scale = float(meta["max_speed"])
     gains = bool(meta["barriernet"])
+    clip = meta.get("squash", "tanh") == "clip"
 
     def act(obs):
         obs = np.asarray(obs, np.float64)
@@ -80,6 +89,7 @@ def numpy_policy(folder: str | Path, env: LandingEnv):
             x = x @ w + b
             if i < len(layers) - 1:
                 x = np.tanh(x)
-        return scale * np.tanh(x[..., :3]), (x[..., 3:] if gains else None)
+        v = np.clip(x[..., :3], -scale, scale) if clip else scale * np.tanh(x[..., :3])
+        return v, (x[..., 3:] if gains else None)
 
     return act

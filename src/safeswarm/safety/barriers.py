@@ -204,10 +204,12 @@ def floor_height(xp, cfg: SafetyConfig, pos, drone_radius: float, pad=None, pad_
 
 
 def bounds(xp, cfg: SafetyConfig, dt: float, pos, alpha, half_size, ceiling: float, drone_half_height: float,
-           max_speed: float, u_ref=None, max_accel: float | None = None, floor=None):
+           max_speed: float, u_ref=None, max_accel: float | None = None, floor=None, floor_next=None):
     """The speed box tightened by the walls, the floor and the ceiling, and, given the reference
     velocity and its slew limit, by what the drone can reach within the step: lo, hi (..., 3).
-    floor (...,): the lowest the drone's bottom may go (`floor_height`; default the floor margin)."""
+    floor (...,): the lowest the drone's bottom may go (`floor_height`; default the floor margin);
+    floor_next (...,): that floor one step on (a moving pad carries its floor along), so a floor
+    that rises under the drone is kept as a barrier on the step, not only on its position now."""
     gamma = xp.minimum(alpha[..., STATIC:STATIC + 1] * dt, 1.0)
     m = cfg.margin
     low = np.array([-half_size[0] + m, -half_size[1] + m, drone_half_height + m], np.float32)
@@ -217,7 +219,11 @@ def bounds(xp, cfg: SafetyConfig, dt: float, pos, alpha, half_size, ceiling: flo
                               (floor + drone_half_height)[..., None]], axis=-1)
     kappa, own = _motion(xp, u_ref)
     # p + dt(κu + own) ≥ low + (1 − γ)(p − low)  ⇔  u ≥ (−γ(p − low)/dt − own)/κ; the same above
-    lo = (-gamma * (pos - low) / dt - own) / kappa
+    rise = 0.0
+    if floor is not None and floor_next is not None:
+        # p⁺ − low⁺ ≥ (1 − γ)(p − low): the floor's own rise over the step comes on top
+        rise = xp.concatenate([xp.zeros(pos.shape[:-1] + (2,), pos.dtype), (floor_next - floor)[..., None]], axis=-1)
+    lo = (rise / dt - gamma * (pos - low) / dt - own) / kappa
     hi = (gamma * (high - pos) / dt - own) / kappa
     lo, hi = xp.maximum(lo, -max_speed), xp.minimum(hi, max_speed)
     if u_ref is not None and max_accel is not None:

@@ -56,4 +56,15 @@ def _single() -> Scenario:
     )
 
 
-BUILTINS = {"static": _static, "moving": _moving, "crowd": _crowd, "single": _single}
+def _obstacles() -> Scenario:
+    # The paper's motivation experiment: one drone, its pad, two obstacles in the way (the
+    # crowd scenario's sizes: three, or larger ones, seldom fit near one start-to-pad line); the
+    # observation layout of `static`, so a single-agent policy learned here flies every drone
+    # of a swarm.
+    base = _static()
+    return replace(base, name="obstacles", drones=replace(base.drones, count=1),
+                   obstacles=replace(base.obstacles, cylinders=1, boxes=1, radius=(0.1, 0.2),
+                                     half_size=(0.1, 0.2), clearance=0.25))
+
+
+BUILTINS = {"static": _static, "moving": _moving, "crowd": _crowd, "single": _single, "obstacles": _obstacles}

@@ -6,13 +6,14 @@ from dataclasses import asdict, dataclass, fields
 
 from safeswarm.errors import SafeSwarmError
 
-ALGOS = ("mappo", "ippo")
+ALGOS = ("mappo", "ippo", "ppo", "td3")
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     algo: str = "mappo"
-    """mappo: centralised critic on the global state; ippo: each drone's critic on its own observation."""
+    """mappo: centralised critic on the global state; ippo: each drone's critic on its own
+    observation; ppo, td3: rejax's single-agent learners on a one-drone scenario (`train.baselines`)."""
     worlds: int = 1024
     """Environments stepped at once."""
     rollout: int = 16

@@ -71,13 +71,8 @@ def start_actor_from(folder: Path, learner, env: LandingEnv, cfg: TrainConfig):
     return learner.replace(params=learner.params.replace(actor=actor), obs_stats=stats)
 
 
-def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path, progress: bool = True,
-          stop_after: int | None = None, stop_when=None) -> list[dict]:
-    """Run (or resume) `cfg.updates` updates in `out`; returns the metrics of every update done.
-
-    `stop_after`: end this call after that many updates (the run stays resumable), for tests.
-    `stop_when(history)`: end this call, checkpointed, as soon as it returns True (benchmarks).
-    """
+def prepare_folder(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path) -> None:
+    """The run folder with its resolved config; refuses a folder that holds another run."""
     if cfg.init_actor and not (Path(cfg.init_actor) / "policy.json").is_file():
         # Checked before the run folder is made, so a typo leaves nothing behind.
         raise SafeSwarmError(f"init_actor {cfg.init_actor}: no policy.json there (a run folder or pretrained:NAME)")
@@ -94,6 +89,16 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
         if strip(previous) != strip(json.loads(json.dumps(described))):
             raise SafeSwarmError(f"{out}: holds a run with another configuration; use a new --out")
     write_text_atomic(config_path, json.dumps(described, indent=2) + "\n")
+
+
+def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path, progress: bool = True,
+          stop_after: int | None = None, stop_when=None) -> list[dict]:
+    """Run (or resume) `cfg.updates` updates in `out`; returns the metrics of every update done.
+
+    `stop_after`: end this call after that many updates (the run stays resumable), for tests.
+    `stop_when(history)`: end this call, checkpointed, as soon as it returns True (benchmarks).
+    """
+    prepare_folder(sc, cfg, safety, out)
 
     if cfg.devices > len(jax.devices()):
         raise SafeSwarmError(f"devices: {cfg.devices} asked, JAX has {len(jax.devices())} "

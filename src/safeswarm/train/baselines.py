@@ -1,0 +1,192 @@
+"""The paper's single-agent baselines, PPO and TD3, from rejax, on one drone's landing.
+
+rejax (a maintained JAX library: the whole training loop is one jitted program over vmapped
+gymnax environments) trains on `env.gymnax_env.SingleDroneLanding`; this module only runs it in
+a run folder like MAPPO's: `updates` chunks of `worlds × rollout` environment steps, a
+checkpoint of rejax's whole train state after each `checkpoint_every` (plain arrays + JSON, so
+a killed run resumes where it was), a metrics line per chunk, and the actor converted into our
+policy format, so `--policy RUN` flies it anywhere MAPPO's policies fly — in the fast
+simulator, in PyBullet, at the ground station, one copy per drone in a swarm.
+
+Each chunk's metrics come from our own evaluator on `eval_episodes` fresh episodes of the
+training scenario with the deterministic policy (rejax's own evaluation reports returns only).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+from tensorboardX import SummaryWriter
+from tqdm import tqdm
+
+from safeswarm.env.gymnax_env import SingleDroneLanding
+from safeswarm.env.landing_env import LandingEnv
+from safeswarm.errors import SafeSwarmError
+from safeswarm.files import write_text_atomic
+from safeswarm.safety.barriers import SafetyConfig
+from safeswarm.scenario.spec import Scenario
+from safeswarm.train import checkpoint
+from safeswarm.train.config import TrainConfig
+from safeswarm.train.networks import ACTOR_INPUT, FINE
+from safeswarm.train.normalize import RunningStats
+
+SINGLE_AGENT = ("ppo", "td3")
+TD3_HIDDEN = (64, 64)  # rejax's TD3 actor and critic width (fixed there)
+EVAL_EPISODES = 256
+
+
+def make_algo(cfg: TrainConfig, env: SingleDroneLanding):
+    """rejax's PPO or TD3 for `cfg`, with tanh hidden layers and observation normalisation (so
+    its actor is our actor). One chunk of training = worlds × rollout environment steps."""
+    from rejax import PPO, TD3
+
+    chunk = cfg.worlds * cfg.rollout
+    common = dict(env=env, total_timesteps=chunk, eval_freq=chunk, skip_initial_evaluation=True,
+                  learning_rate=cfg.lr, gamma=cfg.gamma, max_grad_norm=cfg.max_grad_norm,
+                  normalize_observations=True)
+    if cfg.algo == "ppo":
+        return PPO.create(**common, num_envs=cfg.worlds, num_steps=cfg.rollout, num_epochs=cfg.epochs,
+                          num_minibatches=cfg.minibatches, gae_lambda=cfg.gae_lambda, clip_eps=cfg.clip,
+                          vf_coef=cfg.value_coef, ent_coef=cfg.entropy,
+                          agent_kwargs={"activation": "tanh", "hidden_layer_sizes": tuple(cfg.hidden)})
+    return TD3.create(**common, num_envs=cfg.worlds, actor_kwargs={"activation": "tanh"},
+                      critic_kwargs={"activation": "tanh"}, num_epochs=max(1, cfg.epochs), batch_size=256,
+                      buffer_size=max(131_072, 4 * chunk), fill_buffer=min(8_192, 4 * chunk))
+
+
+def _dense(p) -> tuple[jax.Array, jax.Array]:
+    return jnp.asarray(p["kernel"]), jnp.asarray(p["bias"])
+
+
+def to_policy_tree(algo, ts, obs_size: int) -> tuple[dict, list[int], str]:
+    """rejax's actor as our policy tree ({"actor", "obs_stats"}), its hidden sizes and its
+    output ("tanh" for TD3's squashed output, "clip" for PPO's clipped Gaussian mean).
+
+    rejax normalises all of its inputs; ours normalises the observation and reads the close-up
+    pad view raw. The view's normalisation is affine, so it folds into the first layer exactly."""
+    params = ts.actor_ts.params["params"]
+    if "features" in params:  # PPO: GaussianPolicy(features MLP, action_mean)
+        layers = [_dense(params["features"][f"Dense_{i}"]) for i in range(len(params["features"]))]
+        layers.append(_dense(params["action_mean"]))
+        log_std, squash = jnp.asarray(params["action_log_std"]), "clip"
+    else:  # TD3: DeterministicPolicy, Dense layers then tanh
+        layers = [_dense(params[f"Dense_{i}"]) for i in range(len(params))]
+        log_std, squash = jnp.zeros(3), "tanh"
+    rms = ts.obs_rms_state
+    mean, var = jnp.asarray(rms.mean), jnp.asarray(rms.var)
+    std = jnp.sqrt(var + 1e-8)
+    w0, b0 = layers[0]
+    fine_mean, fine_std = mean[obs_size:], std[obs_size:]
+    w_fine = w0[obs_size:] / fine_std[:, None]
+    b0 = b0 - (fine_mean / fine_std) @ w0[obs_size:]
+    layers[0] = (jnp.concatenate([w0[:obs_size], w_fine]), b0)
+    mlp = {f"Dense_{i}": {"kernel": w, "bias": b} for i, (w, b) in enumerate(layers)}
+    stats = RunningStats(mean=mean[:obs_size], var=var[:obs_size], count=jnp.asarray(rms.count, jnp.float32))
+    hidden = [int(w.shape[1]) for w, _ in layers[:-1]]
+    return {"actor": {"params": {"MLP_0": mlp, "log_std": log_std}}, "obs_stats": stats}, hidden, squash
+
+
+def save_policy(out: Path, algo, ts, sc: Scenario, cfg: TrainConfig, obs_size: int) -> None:
+    tree, hidden, squash = to_policy_tree(algo, ts, obs_size)
+    meta = {"kind": "policy", "scenario": sc.name, "obs_size": obs_size, "k_obstacles": sc.sensing.k_obstacles,
+            "k_drones": sc.sensing.k_drones, "max_speed": sc.max_speed, "hidden": hidden, "barriernet": False,
+            "algo": cfg.algo, "actor_input": ACTOR_INPUT, "squash": squash, "trained_with": "rejax"}
+    checkpoint.save(out, "policy", tree, meta)
+
+
+def _policy(params, key, obs):
+    """Our policy format, deterministic: params = (tree, squash, max_speed) with the strings and
+    the speed static (see `_evaluator`)."""
+    from safeswarm.train.networks import actor_input
+
+    tree, squash, max_speed = params
+    mlp = tree["actor"]["params"]["MLP_0"]
+    x = actor_input(tree["obs_stats"], obs)
+    for i in range(len(mlp)):
+        x = x @ mlp[f"Dense_{i}"]["kernel"] + mlp[f"Dense_{i}"]["bias"]
+        if i < len(mlp) - 1:
+            x = jnp.tanh(x)
+    return max_speed * jnp.tanh(x) if squash == "tanh" else jnp.clip(x, -max_speed, max_speed)
+
+
+def _evaluator(sc: Scenario, safety: SafetyConfig | None, algo, episodes: int, seed: int):
+    """ts → the evaluator's summary of `episodes` deterministic episodes of the training scenario."""
+    from safeswarm.evaluation.runner import run_episodes
+    from safeswarm.evaluation.summary import summarize
+
+    env = LandingEnv(sc, episodes, safety)
+    squash = "clip" if type(algo).__name__ == "PPO" else "tanh"
+
+    class Fly:  # one object for the whole run: the episodes compile once
+        def __call__(self, params, key, obs):
+            return _policy((params, squash, sc.max_speed), key, obs)
+
+    fly = Fly()
+
+    def metrics(ts):
+        tree, _, _ = to_policy_tree(algo, ts, env.obs_size)
+        return summarize(run_episodes(env, fly, episodes, seed, progress=False, params=tree))
+    return metrics
+
+
+def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path,
+                       progress: bool = True, stop_after: int | None = None) -> list[dict]:
+    """Run (or resume) `cfg.updates` chunks of rejax's PPO or TD3 in `out`."""
+    from safeswarm.train.run import prepare_folder
+
+    env = SingleDroneLanding(sc, safety)  # refuses a scenario with more than one drone
+    prepare_folder(sc, cfg, safety, out)
+    algo = make_algo(cfg, env)
+    ts = algo.init_state(jax.random.key(cfg.seed))
+    log_path = out / "metrics.jsonl"
+    history: list[dict] = []
+    start = 0
+    if (out / "checkpoint.json").exists():
+        ts, meta = checkpoint.load(out, "checkpoint", ts)
+        start = int(meta["update"])
+        if log_path.exists():
+            history = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()][:start]
+        write_text_atomic(log_path, "".join(json.dumps(h) + "\n" for h in history))
+    chunk = cfg.worlds * cfg.rollout
+    step = jax.jit(lambda ts: algo.train(train_state=ts)[0])
+    evaluate = _evaluator(sc, safety, algo, EVAL_EPISODES, cfg.seed + 10_000)
+    end = cfg.updates if stop_after is None else min(cfg.updates, start + stop_after)
+    bar = tqdm(total=cfg.updates, initial=start, unit="chunk", disable=not progress, desc=f"{cfg.algo} {sc.name}")
+    t0 = time.perf_counter()
+    board = SummaryWriter(str(out / "tb"), purge_step=start * chunk + 1)
+    with open(log_path, "a") as log, contextlib.closing(board):
+        for u in range(start, end):
+            ts = step(ts)
+            last = (u + 1) % cfg.checkpoint_every == 0 or u + 1 == end
+            m = {"update": u + 1, "agent_steps": (u + 1) * chunk, "wall_s": time.perf_counter() - t0}
+            if last:
+                summary = evaluate(ts)
+                m.update({k: summary[k] for k in ("success_rate", "drone_success_rate", "collision_rate",
+                                                  "precision_cm", "time_s")})
+                for k in ("success_rate", "collision_rate"):
+                    board.add_scalar(f"train/{k}", m[k], m["agent_steps"])
+                bar.set_postfix(success=f"{m['success_rate']:.0%}", collide=f"{m['collision_rate']:.0%}")
+            history.append(m)
+            log.write(json.dumps(m) + "\n")
+            log.flush()
+            bar.update(1)
+            if last:
+                board.flush()
+                checkpoint.save(out, "checkpoint", ts, {"update": u + 1, "scenario": sc.name, "algo": cfg.algo})
+                save_policy(out, algo, ts, sc, cfg, env.env.obs_size)
+    bar.close()
+    return history
+
+
+def check_single_agent(sc: Scenario, cfg: TrainConfig) -> None:
+    if cfg.algo in SINGLE_AGENT and sc.n_drones != 1:
+        raise SafeSwarmError(f"--algo {cfg.algo}: a single-agent learner flies one drone; scenario "
+                             f"{sc.name} has {sc.n_drones} (try --scenario obstacles)")
+    if cfg.algo in SINGLE_AGENT and cfg.barriernet:
+        raise SafeSwarmError(f"--algo {cfg.algo}: BarrierNet gains are MAPPO's")
+

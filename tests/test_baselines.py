@@ -1,0 +1,68 @@
+"""The single-agent baselines: rejax's PPO and TD3 on one drone, in our run folders and policy format."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from safeswarm.env.gymnax_env import SingleDroneLanding
+from safeswarm.errors import SafeSwarmError
+from safeswarm.safety.barriers import SafetyConfig
+from safeswarm.scenario import load
+from safeswarm.train.config import TrainConfig
+
+
+def _perturbed(algo, ts, key):
+    """The initial train state with a non-trivial observation normaliser and actor, so the
+    conversion is checked on something other than zeros and ones."""
+    k1, k2, k3 = jax.random.split(key, 3)
+    rms = ts.obs_rms_state
+    rms = rms.replace(mean=jax.random.normal(k1, rms.mean.shape), var=jnp.exp(jax.random.normal(k2, rms.var.shape)))
+    leaves, tree = jax.tree_util.tree_flatten(ts.actor_ts.params)
+    keys = jax.random.split(k3, len(leaves))
+    params = jax.tree_util.tree_unflatten(tree, [x + 0.3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
+    return ts.replace(obs_rms_state=rms, actor_ts=ts.actor_ts.replace(params=params))
+
+
+@pytest.mark.parametrize("kind", ["td3", "ppo"])
+def test_rejax_actor_converts_exactly_into_our_policy_format(tmp_path, kind):
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.policies.learned import load_policy, numpy_policy
+    from safeswarm.train.baselines import make_algo, save_policy
+
+    sc = load("obstacles")
+    env = SingleDroneLanding(sc, SafetyConfig())
+    cfg = TrainConfig(algo=kind, worlds=4, rollout=8, minibatches=2, epochs=1).validate()
+    algo = make_algo(cfg, env)
+    ts = _perturbed(algo, algo.init_state(jax.random.key(0)), jax.random.key(1))
+    save_policy(tmp_path, algo, ts, sc, cfg, env.env.obs_size)
+
+    # Real observations (the raw local observation and the close-up pad view rejax reads).
+    obs, s = env.reset(jax.random.key(2), env.default_params)
+    lenv = LandingEnv(sc, 1, SafetyConfig())
+    ours, ours_np = load_policy(tmp_path, lenv), numpy_policy(tmp_path, lenv)
+    for k in range(5):
+        obs, s, _, _, _ = env.step(jax.random.key(10 + k), s, jnp.array([0.3, -0.2, -0.4]), env.default_params)
+        x = obs
+        normed = algo.normalize_obs(ts.obs_rms_state, x)
+        if kind == "td3":
+            want = algo.actor.apply(ts.actor_ts.params, normed[None])[0]
+        else:  # PPO flies its Gaussian's mean, clipped to the speed limit
+            dist = algo.actor.apply(ts.actor_ts.params, normed[None], method="_action_dist")
+            want = jnp.clip(dist.mean()[0], -sc.max_speed, sc.max_speed)
+        local = x[: lenv.obs_size][None, None]
+        got = ours(jax.random.key(0), local)[0, 0]
+        got_np, _ = ours_np(np.asarray(local[0]))
+        np.testing.assert_allclose(got, want, atol=1e-4)
+        np.testing.assert_allclose(got_np[0], want, atol=1e-4)
+
+
+def test_single_agent_learners_refuse_a_swarm(tmp_path):
+    from safeswarm.train.baselines import check_single_agent
+
+    with pytest.raises(SafeSwarmError, match="one drone.*static has 4"):
+        check_single_agent(load("static"), TrainConfig(algo="ppo"))
+    with pytest.raises(SafeSwarmError, match="one drone"):
+        SingleDroneLanding(load("static"), None)
