@@ -180,23 +180,26 @@ def test_landing_floor_dips_over_the_centre_keeps_the_rim_and_clears_the_pad_awa
     assert float(floor_height(np, cfg, np.zeros(3, np.float32), 0.06)) == pytest.approx(cfg.margin)  # no pad
 
 
-def test_a_pad_moving_away_lifts_the_drone_with_its_floor():
-    """A drone resting on its floor near the rim of a pad that slides away: the floor rises
-    under it within the step, and the bound keeps the barrier on the step (h⁺ ≥ (1 − γ)h), not
-    only on the floor where it is now."""
-    from safeswarm.safety.barriers import bounds, floor_height
+def test_near_its_pad_a_drone_is_asked_down_no_faster_than_the_landing_speed():
+    from safeswarm.safety.barriers import bounds, descent_cap, floor_height
 
-    cfg, dt = SafetyConfig(), 0.04
-    pad, pad_vel = np.array([0.0, 0.0, 0.1], np.float32), np.array([-0.3, 0.0, 0.0], np.float32)
-    floor = float(floor_height(np, cfg, np.array([0.14, 0.0, 0.0], np.float32), 0.06, pad, 0.15))
-    pos = np.array([0.14, 0.0, floor + 0.0125], np.float32)  # bottom (half height 12.5 mm) on the floor
+    cfg, dt, hh = SafetyConfig(), 0.04, 0.0125
+    pad = np.array([0.0, 0.0, 0.1], np.float32)
     alpha = cfg.alphas()
-    now = floor_height(np, cfg, pos, 0.06, pad, 0.15)
-    nxt = floor_height(np, cfg, pos, 0.06, pad + dt * pad_vel, 0.15)
-    assert nxt > now  # the ramp moves under the drone
-    box = lambda fn: bounds(np, cfg, dt, pos, alpha, (4.0, 4.0), 3.0, 0.0125, 1.0, floor=now, floor_next=fn)  # noqa: E731
-    lo_static, _ = box(None)
-    lo_moving, _ = box(nxt)
-    assert lo_static[2] == pytest.approx(0.0, abs=1e-6)  # blind to the motion: it may stay put
-    assert lo_moving[2] == pytest.approx((nxt - now) / dt, rel=1e-5)  # keeps up with the rise
-    assert lo_moving[2] > 0
+
+    def lowest(xy, height):
+        pos = np.array([*xy, 0.1 + hh + height], np.float32)
+        cap = descent_cap(np, cfg, pos, hh, 1.0, pad, 0.15)
+        floor = floor_height(np, cfg, pos, 0.06, pad, 0.15)
+        lo, _ = bounds(np, cfg, dt, pos, alpha, (4.0, 4.0), 3.0, hh, 1.0, floor=floor, descent=cap)
+        lo_free, _ = bounds(np, cfg, dt, pos, alpha, (4.0, 4.0), 3.0, hh, 1.0, floor=floor)
+        return float(lo[2]), float(lo_free[2])
+
+    capped, free = lowest((0.0, 0.0), 0.25)  # over the pad, 25 cm up: the floor alone allows 0.6 m/s
+    assert free < -cfg.landing_speed - 0.2 and capped == pytest.approx(-cfg.landing_speed)
+    capped, free = lowest((0.0, 0.0), 0.02)  # close to touchdown the floor's own bound is the tighter
+    assert capped == pytest.approx(free) and capped > -cfg.landing_speed
+    capped, free = lowest((1.0, 0.0), 0.25)  # away from the pad: no cap
+    assert capped == pytest.approx(free)
+    capped, free = lowest((0.0, 0.0), cfg.landing_zone + 0.2)  # above the zone: no cap
+    assert capped == pytest.approx(free)

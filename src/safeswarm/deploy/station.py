@@ -200,7 +200,7 @@ class GroundStation:
                                         Sensed(*(np.asarray(x) for x in solids)),
                                         Sensed(*(np.asarray(x) for x in drones)),
                                         u_ref=np.stack([st.command for st in self.state]).astype(np.float32),
-                                        pad=pads.astype(np.float32), pad_vel=pad_vel.astype(np.float32))
+                                        pad=pads.astype(np.float32))
                     u, changed = np.asarray(f.u, float), np.asarray(f.changed)
                     for i in np.flatnonzero(flying):
                         self.links[i].send_velocity_world(u[i])

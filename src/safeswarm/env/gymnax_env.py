@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import crazyflow  # noqa: F401  (before gymnax, which imports scipy: crazyflow sets scipy's array API flag)
 import jax
 import jax.numpy as jnp
 from flax import struct

@@ -94,7 +94,7 @@ class PybulletEpisodes:
         s, g, _, terminated, truncated, _, _ = self.env.account(before, s, g, filtered)
         return s, (terminated | truncated)[0], w.drone_vel(s)[0], self._perceive(s)
 
-    def _filter(self, u, alpha, solids, drones, pos, u_ref, pad, pad_vel):
+    def _filter(self, u, alpha, solids, drones, pos, u_ref, pad):
         n = u.shape[0]
         if self.safety is None:
             return u, np.zeros(n, bool), np.zeros(n), np.zeros(n, bool)
@@ -105,7 +105,7 @@ class PybulletEpisodes:
             alpha = alpha_from_logits(np, self.safety, alpha)
         f = filter_velocity(np, self.safety, self.env.limits, np.asarray(pos), u.astype(np.float32),
                             np_sensed(solids), np_sensed(drones), u_ref=np.asarray(u_ref), alpha=alpha,
-                            pad=np.asarray(pad), pad_vel=np.asarray(pad_vel))
+                            pad=np.asarray(pad))
         return f.u, f.changed, f.correction, f.slack_event
 
     # -- episodes ----------------------------------------------------------------------------
@@ -128,7 +128,7 @@ class PybulletEpisodes:
         for _ in range(sc.max_steps):
             obs, solids, drones, pos, u_ref, pad_pos, pad_vel, crowd_pos, crowd_vel, status = perceived
             u, alpha = self.policy(rng, np.asarray(obs))
-            u, changed, correction, slack_event = self._filter(u, alpha, solids, drones, pos, u_ref, pad_pos, pad_vel)
+            u, changed, correction, slack_event = self._filter(u, alpha, solids, drones, pos, u_ref, pad_pos)
             flying = np.asarray(status) == FLYING
             if sc.sensing.action_latency:
                 cmd, s1 = self._begin(s, np.asarray(u))

@@ -82,6 +82,12 @@ class SafetyConfig:
     centimetres take seconds — long enough for a moving pad to slide out from under the drone.
     A bound below the top lets the drone touch down in finite time, at most α × (depth +
     touching tolerance) fast (about 0.1 m/s at the defaults), far under the touchdown speed."""
+    landing_speed: float = 0.25
+    """m/s, the fastest a drone is asked to descend within `landing_zone` above its pad's top
+    (and within the approach ramp of the pad): its velocity trails the command, so a faster
+    descent reached the pad faster than the touchdown speed allows (`descent_cap`)."""
+    landing_zone: float = 0.3
+    """m above the pad's top where the landing speed holds."""
     escape_gain: float = 1.0
     """How much of a command pressing into a solid within `escape_band` of its safety radius is
     turned along the solid's side (0: none) — the way out of the barrier's deadlock."""
@@ -203,13 +209,31 @@ def floor_height(xp, cfg: SafetyConfig, pos, drone_radius: float, pad=None, pad_
     return top + away * (far - top) - dip
 
 
+def descent_cap(xp, cfg: SafetyConfig, pos, drone_half_height: float, max_speed: float, pad=None,
+                pad_radius: float = 0.0):
+    """The fastest the drone may be asked to descend (...,): `landing_speed` within
+    `landing_zone` above its own pad's top and over or near the pad, the speed limit elsewhere.
+
+    The floor's barrier bounds the descent by α × the height left, but the drone's velocity
+    trails its command: a drone asked down at 0.5 m/s from 25 cm above its pad still came down
+    at 0.3–0.4 m/s when it touched (measured on `moving`), and with a moving pad's own speed
+    that is a crash onto the pad (touchdown faster than `Landing.touchdown_speed` relative to
+    it). Asked no faster than `landing_speed` near the pad, it touches down gently."""
+    cap = xp.full(pos.shape[:-1], max_speed, dtype=pos.dtype)
+    if pad is None:
+        return cap
+    dist = xp.sqrt(xp.sum((pos[..., :2] - pad[..., :2]) ** 2, axis=-1))
+    height = pos[..., 2] - drone_half_height - pad[..., 2]
+    near = (dist < pad_radius + cfg.approach_ramp) & (height < cfg.landing_zone)
+    return xp.where(near, xp.minimum(cap, cfg.landing_speed), cap)
+
+
 def bounds(xp, cfg: SafetyConfig, dt: float, pos, alpha, half_size, ceiling: float, drone_half_height: float,
-           max_speed: float, u_ref=None, max_accel: float | None = None, floor=None, floor_next=None):
+           max_speed: float, u_ref=None, max_accel: float | None = None, floor=None, descent=None):
     """The speed box tightened by the walls, the floor and the ceiling, and, given the reference
     velocity and its slew limit, by what the drone can reach within the step: lo, hi (..., 3).
     floor (...,): the lowest the drone's bottom may go (`floor_height`; default the floor margin);
-    floor_next (...,): that floor one step on (a moving pad carries its floor along), so a floor
-    that rises under the drone is kept as a barrier on the step, not only on its position now."""
+    descent (...,): the fastest it may descend (`descent_cap`; default the speed limit)."""
     gamma = xp.minimum(alpha[..., STATIC:STATIC + 1] * dt, 1.0)
     m = cfg.margin
     low = np.array([-half_size[0] + m, -half_size[1] + m, drone_half_height + m], np.float32)
@@ -219,13 +243,11 @@ def bounds(xp, cfg: SafetyConfig, dt: float, pos, alpha, half_size, ceiling: flo
                               (floor + drone_half_height)[..., None]], axis=-1)
     kappa, own = _motion(xp, u_ref)
     # p + dt(κu + own) ≥ low + (1 − γ)(p − low)  ⇔  u ≥ (−γ(p − low)/dt − own)/κ; the same above
-    rise = 0.0
-    if floor is not None and floor_next is not None:
-        # p⁺ − low⁺ ≥ (1 − γ)(p − low): the floor's own rise over the step comes on top
-        rise = xp.concatenate([xp.zeros(pos.shape[:-1] + (2,), pos.dtype), (floor_next - floor)[..., None]], axis=-1)
-    lo = (rise / dt - gamma * (pos - low) / dt - own) / kappa
+    lo = (-gamma * (pos - low) / dt - own) / kappa
     hi = (gamma * (high - pos) / dt - own) / kappa
     lo, hi = xp.maximum(lo, -max_speed), xp.minimum(hi, max_speed)
+    if descent is not None:
+        lo = xp.concatenate([lo[..., :2], xp.maximum(lo[..., 2:], -descent[..., None])], axis=-1)
     if u_ref is not None and max_accel is not None:
         reach = max_accel * dt
         lo, hi = xp.maximum(lo, u_ref - reach), xp.minimum(hi, u_ref + reach)

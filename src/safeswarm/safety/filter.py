@@ -10,7 +10,8 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 
-from safeswarm.safety.barriers import PEDESTRIAN, SafetyConfig, bounds, drone_rows, escape, floor_height, solid_rows
+from safeswarm.safety.barriers import (PEDESTRIAN, SafetyConfig, bounds, descent_cap, drone_rows, escape, floor_height,
+                                       solid_rows)
 from safeswarm.safety.qp import solve, solve_sparse
 
 
@@ -58,16 +59,15 @@ class Filtered(NamedTuple):
 
 
 def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: Sensed, drones: Sensed,
-                    u_ref=None, alpha=None, differentiable: bool = False, pad=None, pad_vel=None) -> Filtered:
+                    u_ref=None, alpha=None, differentiable: bool = False, pad=None) -> Filtered:
     """The command closest to `u_nominal` (..., 3) that keeps every barrier.
 
     u_ref (..., 3): the drone's reference velocity now (the command it is slewing toward
     under the acceleration limit); with it the filter plans the step's real motion and knows
     which velocities the drone can reach, so that "no safe command within reach" is flagged
     instead of flown into. pad (..., 3): the drone's own pad's top centre, for the landing-aware
-    floor (without it the floor is the floor margin everywhere); pad_vel (..., 3) its velocity, so
-    the floor it carries is kept on the step as the pad moves. alpha (..., 3) overrides the
-    configured class-K gains (BarrierNet).
+    floor and the landing speed limit (without it the floor is the floor margin everywhere).
+    alpha (..., 3) overrides the configured class-K gains (BarrierNet).
     `differentiable` solves every problem of the batch (JAX can then differentiate through it)
     instead of only those whose nominal command breaks a barrier (same answers, faster).
     """
@@ -78,11 +78,9 @@ def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: 
     da, db, dm, _ = drone_rows(xp, cfg, lim.dt, lim.drone_radius, drones.vec, drones.vel, drones.tag,
                                drones.mask, alpha, u_ref)
     floor = floor_height(xp, cfg, pos, lim.drone_radius, pad, lim.pad_radius)
-    floor_next = None
-    if pad is not None and pad_vel is not None:
-        floor_next = floor_height(xp, cfg, pos, lim.drone_radius, pad + lim.dt * pad_vel, lim.pad_radius)
     lo, hi = bounds(xp, cfg, lim.dt, pos, alpha, lim.half_size, lim.ceiling, lim.drone_half_height, lim.max_speed,
-                    u_ref, lim.max_accel, floor, floor_next)
+                    u_ref, lim.max_accel, floor,
+                    descent_cap(xp, cfg, pos, lim.drone_half_height, lim.max_speed, pad, lim.pad_radius))
     a = xp.concatenate([sa, da], axis=-2)
     b = xp.concatenate([sb, db], axis=-1)
     valid = xp.concatenate([sm, dm], axis=-1)
