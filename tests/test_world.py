@@ -128,14 +128,19 @@ def test_pads_move_as_specified():
     ones = jnp.ones(501)
     for kind in (LINEAR, CIRCULAR):
         pos, vel = pad_motion(t, origin, jnp.full(501, kind), 0.25 * ones, 0.6 * ones, 0.3 * ones, 0.1 * ones)
-        speed = np.linalg.norm(np.asarray(vel), axis=-1)
-        np.testing.assert_allclose(speed, 0.25, atol=1e-5)
-        r = np.linalg.norm(np.asarray(pos), axis=-1)
+        pos, vel = np.asarray(pos), np.asarray(vel)
+        speed = np.linalg.norm(vel, axis=-1)
+        r = np.linalg.norm(pos, axis=-1)
+        # The velocity is the position's derivative (central differences, 40 ms apart).
+        np.testing.assert_allclose((pos[2:] - pos[:-2]) / (t[2] - t[0]), vel[1:-1], atol=2e-3)
         if kind == LINEAR:
+            # Back and forth, the asked amplitude either side, top speed as asked, and it slows
+            # down to turn: no step changes the velocity by more than a smooth swing would.
             assert r.max() <= 0.6 + 1e-5 and r.max() > 0.59
-            step = np.diff(np.asarray(pos), axis=0) / 0.04
-            np.testing.assert_allclose(np.linalg.norm(step, axis=-1)[speed[1:] > 0], 0.25, atol=0.03)
+            assert speed.max() == pytest.approx(0.25, abs=1e-3) and speed.min() < 0.01
+            assert np.abs(np.diff(vel, axis=0)).max() <= 0.25 ** 2 / 0.6 * 0.04 + 1e-4
         else:
+            np.testing.assert_allclose(speed, 0.25, atol=1e-5)
             np.testing.assert_allclose(r, 0.6, atol=1e-5)
 
 

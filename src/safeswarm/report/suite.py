@@ -41,10 +41,12 @@ METHODS = (
     Method("safeswarm", "SafeSwarm (MAPPO + safety layer)", "pretrained:{scenario}", "cbf"),
     Method("marlander", "MARLander-style MARL (no safety layer, 3 m/s)", "pretrained:marlander-{scenario}", "none",
            max_speed=3.0),
-    Method("ppo", "PPO", "pretrained:ppo-{scenario}", "none"),
-    Method("ppo_cbf", "PPO + barrier", "pretrained:ppo-{scenario}", "cbf"),
-    Method("td3", "TD3", "pretrained:td3-{scenario}", "none"),
-    Method("td3_cbf", "TD3 + barrier", "pretrained:td3-{scenario}", "cbf"),
+    # Single-agent learners (rejax), trained on one drone among obstacles (`obstacles`), one
+    # copy per drone; "+ barrier" trained and flown through the safety layer.
+    Method("ppo", "PPO (single-agent, per drone)", "pretrained:ppo", "none"),
+    Method("ppo_cbf", "PPO + barrier", "pretrained:ppo-cbf", "cbf"),
+    Method("td3", "TD3 (single-agent, per drone)", "pretrained:td3", "none"),
+    Method("td3_cbf", "TD3 + barrier", "pretrained:td3-cbf", "cbf"),
     Method("apf", "PID + potential field", "apf", "none"),
     Method("apf_cbf", "PID + potential field + safety layer", "apf", "cbf"),
 )

@@ -52,16 +52,18 @@ def training_figure(run: Path, out: Path | None = None) -> Path:
     import matplotlib.pyplot as plt
 
     rows = read_metrics(run)
-    x = np.array([r["agent_steps"] for r in rows], float) / 1e6
-    # Logs of older runs lack the later panels' metrics: those panels are left out.
-    panels = [(k, label) for k, label in PANELS if all(k in r for r in rows)]
+    # A panel draws the lines that have its metric: older runs lack the later metrics, and the
+    # single-agent baselines score success only at their checkpoints (and have no value loss).
+    panels = [(k, label) for k, label in PANELS if any(k in r for r in rows)]
     cols = 3 if len(panels) > 4 else 2
     fig, axes = plt.subplots(2, cols, figsize=(5 * cols, 6.5), constrained_layout=True, squeeze=False)
-    window = max(1, len(rows) // 25)
     for ax in axes.ravel()[len(panels):]:
         ax.set_visible(False)
     for ax, (key, label) in zip(axes.ravel(), panels):
-        y = np.array([r[key] for r in rows], float)
+        have = [r for r in rows if key in r]
+        window = max(1, len(have) // 25)
+        x = np.array([r["agent_steps"] for r in have], float) / 1e6
+        y = np.array([r[key] for r in have], float)
         ax.plot(x, y, color="0.75", lw=0.8, label="per update")
         ax.plot(x, smooth(y, window), color="C0", lw=1.8, label=f"mean of {window}")
         ax.set_title(label)
@@ -69,6 +71,8 @@ def training_figure(run: Path, out: Path | None = None) -> Path:
         ax.grid(alpha=0.3)
         if key.endswith("rate"):
             ax.set_ylim(-0.02, 1.02)
+    if not panels:
+        raise SafeSwarmError(f"{run}: metrics.jsonl has none of {', '.join(k for k, _ in PANELS)} yet")
     axes[0, 0].legend(loc="lower right", fontsize=8)
     fig.suptitle(f"training: {run.name}")
     out = out or run / "training.png"

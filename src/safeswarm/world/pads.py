@@ -1,4 +1,4 @@
-"""Landing-pad motion: static, linear back-and-forth, circular; closed form in time."""
+"""Landing-pad motion: static, linear back-and-forth (sinusoidal), circular; closed form in time."""
 
 from __future__ import annotations
 
@@ -13,16 +13,17 @@ def pad_motion(t: Array, origin: Array, kind: Array, speed: Array, amplitude: Ar
                heading: Array, phase: Array) -> tuple[Array, Array]:
     """Pad centre (..., 2) and velocity (..., 2) at time `t` (shaped like `kind`, or broadcastable).
 
-    Linear pads move along `heading` on a triangle wave of half-length `amplitude` at constant
-    `speed`; circular pads go round a circle of radius `amplitude` about `origin`.
+    Linear pads swing back and forth along `heading`, `amplitude` either side of `origin`, as a
+    sinusoid whose top speed is `speed`: a platform slows down before it turns. (It was a
+    triangle wave at constant speed; its instant reversals doubled a tracking drone's speed
+    relative to its pad for a step, and a touchdown then was a crash.) Circular pads go round a
+    circle of radius `amplitude` about `origin` at `speed`.
     """
     amp = jnp.maximum(amplitude, 1e-6)
-    # Linear: u advances 1 per amplitude travelled; arcsin(sin) is a unit triangle wave.
     u = speed * t / amp + phase
-    s = (2.0 / jnp.pi) * jnp.arcsin(jnp.sin(0.5 * jnp.pi * u))
     direction = jnp.stack([jnp.cos(heading), jnp.sin(heading)], axis=-1)
-    lin_pos = origin + (amp * s)[..., None] * direction
-    lin_vel = (speed * jnp.sign(jnp.cos(0.5 * jnp.pi * u)))[..., None] * direction
+    lin_pos = origin + (amp * jnp.sin(u))[..., None] * direction
+    lin_vel = (speed * jnp.cos(u))[..., None] * direction
     # Circular: angle advances speed / radius per second.
     ang = speed * t / amp + phase
     ring = jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=-1)
