@@ -66,3 +66,13 @@ def test_single_agent_learners_refuse_a_swarm(tmp_path):
         check_single_agent(load("static"), TrainConfig(algo="ppo"))
     with pytest.raises(SafeSwarmError, match="one drone"):
         SingleDroneLanding(load("static"), None)
+
+
+def test_the_baselines_scenario_shares_the_swarms_observation_layout():
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.world.layout import check_feasible
+
+    one, swarm = load("obstacles"), load("static")
+    check_feasible(one)  # raises below 95 % of layouts placed
+    assert one.n_drones == 1 and one.obstacles.count == 2
+    assert LandingEnv(one, 1).obs_size == LandingEnv(swarm, 1).obs_size

@@ -99,32 +99,20 @@ def save_policy(out: Path, algo, ts, sc: Scenario, cfg: TrainConfig, obs_size: i
     checkpoint.save(out, "policy", tree, meta)
 
 
-def _policy(params, key, obs):
-    """Our policy format, deterministic: params = (tree, squash, max_speed) with the strings and
-    the speed static (see `_evaluator`)."""
-    from safeswarm.train.networks import actor_input
-
-    tree, squash, max_speed = params
-    mlp = tree["actor"]["params"]["MLP_0"]
-    x = actor_input(tree["obs_stats"], obs)
-    for i in range(len(mlp)):
-        x = x @ mlp[f"Dense_{i}"]["kernel"] + mlp[f"Dense_{i}"]["bias"]
-        if i < len(mlp) - 1:
-            x = jnp.tanh(x)
-    return max_speed * jnp.tanh(x) if squash == "tanh" else jnp.clip(x, -max_speed, max_speed)
-
-
 def _evaluator(sc: Scenario, safety: SafetyConfig | None, algo, episodes: int, seed: int):
     """ts → the evaluator's summary of `episodes` deterministic episodes of the training scenario."""
     from safeswarm.evaluation.runner import run_episodes
     from safeswarm.evaluation.summary import summarize
 
+    from safeswarm.policies.learned import actor_action
+
     env = LandingEnv(sc, episodes, safety)
-    squash = "clip" if type(algo).__name__ == "PPO" else "tanh"
+    _, hidden, squash = to_policy_tree(algo, algo.init_state(jax.random.key(0)), env.obs_size)
+    meta = {"hidden": hidden, "barriernet": False, "max_speed": sc.max_speed, "squash": squash}
 
     class Fly:  # one object for the whole run: the episodes compile once
         def __call__(self, params, key, obs):
-            return _policy((params, squash, sc.max_speed), key, obs)
+            return actor_action(meta, params, obs)
 
     fly = Fly()
 
