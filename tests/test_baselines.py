@@ -76,3 +76,22 @@ def test_the_baselines_scenario_shares_the_swarms_observation_layout():
     check_feasible(one)  # raises below 95 % of layouts placed
     assert one.n_drones == 1 and one.obstacles.count == 2
     assert LandingEnv(one, 1).obs_size == LandingEnv(swarm, 1).obs_size
+
+
+def test_a_baseline_run_resumes_where_it_stopped_and_its_policy_flies(tmp_path):
+    from safeswarm.train.baselines import train_single_agent
+
+    sc = load("obstacles")
+    cfg = TrainConfig(algo="ppo", worlds=8, rollout=8, minibatches=2, epochs=1, updates=2, checkpoint_every=1).validate()
+    first = train_single_agent(sc, cfg, SafetyConfig(), tmp_path, progress=False, stop_after=1)
+    assert [h["update"] for h in first] == [1] and (tmp_path / "checkpoint.json").is_file()
+    both = train_single_agent(sc, cfg, SafetyConfig(), tmp_path, progress=False)  # resumes at update 2
+    assert [h["update"] for h in both] == [1, 2] and both[0] == first[0]
+    assert 0.0 <= both[1]["success_rate"] <= 1.0 and both[1]["agent_steps"] == 2 * 8 * 8
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.policies import resolve
+
+    env = LandingEnv(load("static"), 2, SafetyConfig())  # a single-agent policy flies a swarm
+    _, obs = env.reset(jax.random.key(0))
+    act = resolve(str(tmp_path), env)(jax.random.key(1), obs.local)
+    assert act.shape == (2, 4, 3) and bool(jnp.all(jnp.abs(act) <= sc.max_speed + 1e-6))

@@ -50,18 +50,18 @@ def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
     return tree, meta
 
 
+def actor_action(meta: dict, tree: dict, obs):
+    """The deterministic velocity of the policy `tree` ({"actor", "obs_stats"}) that `meta`
+    describes (hidden sizes, BarrierNet, speed limit, squash): a pure function, so the tree may
+    be a traced argument (a learner's changing parameters)."""
+    mean, _, _ = _actor(meta).apply(tree["actor"], actor_input(tree["obs_stats"], obs))
+    scale = float(meta["max_speed"])
+    return jnp.clip(mean, -scale, scale) if meta.get("squash", "tanh") == "clip" else scale * jnp.tanh(mean)
+
+
 def load_policy(folder: str | Path, env: LandingEnv):
     tree, meta = read_policy(folder, env)
-    actor = _actor(meta)
-    scale = float(meta["max_speed"])
-
-    clip = meta.get("squash", "tanh") == "clip"
-
-    def act(key, obs):
-        mean, _, _ = actor.apply(tree["actor"], actor_input(tree["obs_stats"], obs))
-        return jnp.clip(mean, -scale, scale) if clip else scale * jnp.tanh(mean)
-
-    return act
+    return lambda key, obs: actor_action(meta, tree, obs)
 
 
 def numpy_policy(folder: str | Path, env: LandingEnv):

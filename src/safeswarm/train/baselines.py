@@ -32,11 +32,10 @@ from safeswarm.safety.barriers import SafetyConfig
 from safeswarm.scenario.spec import Scenario
 from safeswarm.train import checkpoint
 from safeswarm.train.config import TrainConfig
-from safeswarm.train.networks import ACTOR_INPUT, FINE
+from safeswarm.train.networks import ACTOR_INPUT
 from safeswarm.train.normalize import RunningStats
 
 SINGLE_AGENT = ("ppo", "td3")
-TD3_HIDDEN = (64, 64)  # rejax's TD3 actor and critic width (fixed there)
 EVAL_EPISODES = 256
 
 
@@ -54,6 +53,7 @@ def make_algo(cfg: TrainConfig, env: SingleDroneLanding):
                           num_minibatches=cfg.minibatches, gae_lambda=cfg.gae_lambda, clip_eps=cfg.clip,
                           vf_coef=cfg.value_coef, ent_coef=cfg.entropy,
                           agent_kwargs={"activation": "tanh", "hidden_layer_sizes": tuple(cfg.hidden)})
+    # rejax fixes TD3's actor and critic at 64 x 64: `hidden` does not apply.
     return TD3.create(**common, num_envs=cfg.worlds, actor_kwargs={"activation": "tanh"},
                       critic_kwargs={"activation": "tanh"}, num_epochs=max(1, cfg.epochs), batch_size=256,
                       buffer_size=max(131_072, 4 * chunk), fill_buffer=min(8_192, 4 * chunk))

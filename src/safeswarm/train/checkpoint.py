@@ -102,5 +102,7 @@ def load(folder: Path, name: str, like):
         if _is_key(leaf):
             out.append(jax.random.wrap_key_data(arr))
         else:
-            out.append(jax.numpy.asarray(arr, dtype=leaf.dtype))
+            # A plain Python number in `like` (rejax's initial states hold some) takes its
+            # numpy type.
+            out.append(jax.numpy.asarray(arr, dtype=getattr(leaf, "dtype", None) or np.asarray(leaf).dtype))
     return jax.tree_util.tree_unflatten(treedef, out), meta
