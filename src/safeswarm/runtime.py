@@ -38,9 +38,8 @@ def _machine_tag() -> str:
     return hashlib.sha256(f"{platform.machine()} {flags}".encode()).hexdigest()[:12]
 
 
-def configure_jax(host_devices: int | None = None, persistent_cache: bool = True) -> None:
-    """Enable the persistent compilation cache (unless told not to); optionally split the CPU
-    into host devices."""
+def configure_jax(host_devices: int | None = None) -> None:
+    """Enable the persistent compilation cache; optionally split the CPU into host devices."""
     if host_devices is not None and host_devices > 1:
         flags = os.environ.get("XLA_FLAGS", "")
         if "xla_force_host_platform_device_count" not in flags:
@@ -56,9 +55,6 @@ def configure_jax(host_devices: int | None = None, persistent_cache: bool = True
         import crazyflow  # noqa: F401
     import jax
 
-    if not persistent_cache:
-        jax.config.update("jax_enable_compilation_cache", False)
-        return
     path = cache_dir() / f"jax-{_machine_tag()}"
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
