@@ -182,6 +182,7 @@ def test_the_shipped_single_policy_loads_and_lands():
     origin.json says it did (100 % on 1,000 episodes), here on 50."""
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.evaluation.runner import run_episodes
+    from safeswarm.policies import resolve
     from safeswarm.policies.pretrained import available, origin
     from safeswarm.safety import SafetyConfig
 
