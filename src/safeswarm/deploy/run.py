@@ -69,14 +69,14 @@ def prepare(swarm_path, policy: str, sim: bool, out: Path, calls=None, sim_link:
     uris = [d.uri for d in swarm.drones]
     if sim:
         sim_swarm = SimSwarm(sc, calls)
-        links = [SimLink(sim_swarm, i, d.uri) for i, d in enumerate(swarm.drones)]
-        if sim_link == "crtp":
+        if sim_link == "crtp":  # cflib links to these peers are made below, as for real drones
             from safeswarm.deploy.crtp_peer import peers_for
 
-            peers = peers_for(sim_swarm)
-            closers.extend(p.close for p in peers)
-            uris, links = [p.uri for p in peers], None
-            sim_swarm.peers = peers
+            sim_swarm.peers = peers_for(sim_swarm)
+            closers.extend(p.close for p in sim_swarm.peers)
+            uris = [p.uri for p in sim_swarm.peers]
+        else:
+            links = [SimLink(sim_swarm, i, d.uri) for i, d in enumerate(swarm.drones)]
         mocap = SimMocap(sim_swarm, [d.body for d in swarm.drones], [d.pad for d in swarm.drones], swarm.extpos_hz)
         sim_swarm.start()
         closers.append(sim_swarm.close)
@@ -93,7 +93,7 @@ def prepare(swarm_path, policy: str, sim: bool, out: Path, calls=None, sim_link:
                                  f"(it sees: {', '.join(sorted(mocap.poses.names())) or 'none'}; motors not armed)")
         if d.pad and mocap.poses.get(d.pad) is None:
             raise SafeSwarmError(f"drones[{i}].pad: mocap has no rigid body {d.pad!r} (motors not armed)")
-    if links is None or not sim:
+    if links is None:  # real drones, or the rehearsal's CRTP peers
         cache = Path(out) / "cflib-cache"  # cflib keeps each drone's tables of contents here
         cache.mkdir(parents=True, exist_ok=True)
         links = [CflibLink(uri, i, calls, cache=str(cache)) for i, uri in enumerate(uris)]

@@ -36,6 +36,8 @@ def _track(history: list, t: float, p: np.ndarray, span: float) -> np.ndarray:
         history.pop(0)
     (t0, p0), (t1, p1) = history[0], history[-1]
     return (p1 - p0) / (t1 - t0) if t1 > t0 else np.zeros(3)
+
+
 LAND_S = 2.0  # s the high-level land takes to come down to the pad's top
 
 

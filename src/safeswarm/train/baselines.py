@@ -99,7 +99,7 @@ def save_policy(out: Path, algo, ts, sc: Scenario, cfg: TrainConfig, obs_size: i
     checkpoint.save(out, "policy", tree, meta)
 
 
-def _evaluator(sc: Scenario, safety: SafetyConfig | None, algo, episodes: int, seed: int):
+def _evaluator(sc: Scenario, safety: SafetyConfig | None, algo, ts, episodes: int, seed: int):
     """ts → the evaluator's summary of `episodes` deterministic episodes of the training scenario."""
     from safeswarm.evaluation.runner import run_episodes
     from safeswarm.evaluation.summary import summarize
@@ -107,7 +107,7 @@ def _evaluator(sc: Scenario, safety: SafetyConfig | None, algo, episodes: int, s
     from safeswarm.policies.learned import actor_action
 
     env = LandingEnv(sc, episodes, safety)
-    _, hidden, squash = to_policy_tree(algo, algo.init_state(jax.random.key(0)), env.obs_size)
+    _, hidden, squash = to_policy_tree(algo, ts, env.obs_size)  # the shapes, fixed for the run
     meta = {"hidden": hidden, "barriernet": False, "max_speed": sc.max_speed, "squash": squash}
 
     class Fly:  # one object for the whole run: the episodes compile once
@@ -142,7 +142,7 @@ def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | No
         write_text_atomic(log_path, "".join(json.dumps(h) + "\n" for h in history))
     chunk = cfg.worlds * cfg.rollout
     step = jax.jit(lambda ts: algo.train(train_state=ts)[0])
-    evaluate = _evaluator(sc, safety, algo, EVAL_EPISODES, cfg.seed + 10_000)
+    evaluate = _evaluator(sc, safety, algo, ts, EVAL_EPISODES, cfg.seed + 10_000)
     end = cfg.updates if stop_after is None else min(cfg.updates, start + stop_after)
     bar = tqdm(total=cfg.updates, initial=start, unit="chunk", disable=not progress, desc=f"{cfg.algo} {sc.name}")
     t0 = time.perf_counter()
