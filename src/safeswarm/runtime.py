@@ -60,3 +60,40 @@ def configure_jax(host_devices: int | None = None) -> None:
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def _count_lines(path: str) -> int | None:
+    try:
+        with open(path) as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return None
+
+
+def release_compiled_programs_if_crowded(fraction: float = 0.5) -> bool:
+    """Drop this process's compiled XLA programs once its memory mappings near the kernel's limit.
+
+    XLA:CPU maps every compiled kernel into pages of its own, three mappings a kernel: one
+    evaluation program of a swarm scenario holds about 3,000. A process that compiles dozens of
+    programs (the report suite, the test suite) reaches Linux's per-process limit
+    (vm.max_map_count, 65,530 by default) and XLA then segfaults in whatever maps memory next.
+    Loops over many programs call this between them; it clears JAX's caches (which are what keep
+    the executables alive) only when more than `fraction` of the limit is in use, so programs a
+    loop reuses stay compiled in the usual case. Returns whether it cleared.
+    """
+    used = _count_lines("/proc/self/maps")
+    if used is None:  # not Linux: no such limit to guard
+        return False
+    try:
+        limit = int(Path("/proc/sys/vm/max_map_count").read_text())
+    except (OSError, ValueError):
+        limit = 65530
+    if used <= fraction * limit:
+        return False
+    import gc
+
+    import jax
+
+    jax.clear_caches()
+    gc.collect()
+    return True

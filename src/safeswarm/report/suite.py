@@ -73,6 +73,7 @@ def evaluate_suite(episodes: int, seed: int, batch: int, progress: bool = True, 
     from safeswarm.evaluation.runner import run_episodes
     from safeswarm.evaluation.summary import summarize
     from safeswarm.policies import resolve
+    from safeswarm.runtime import release_compiled_programs_if_crowded
     from safeswarm.safety import SafetyConfig
     from safeswarm.scenario import load
 
@@ -82,6 +83,7 @@ def evaluate_suite(episodes: int, seed: int, batch: int, progress: bool = True, 
         for m in methods:
             if name not in m.scenarios:
                 continue
+            release_compiled_programs_if_crowded()
             policy = m.policy.format(scenario=name)
             if not _available(policy):
                 rows.append(Row(m, name, note=f"not shipped ({policy})"))
@@ -109,11 +111,13 @@ def evaluate_engines(episodes: int, seed: int, batch: int, workers: int = 1, pro
     from safeswarm.evaluation.summary import summarize
     from safeswarm.policies import resolve
     from safeswarm.pybullet.parallel import run_pybullet
+    from safeswarm.runtime import release_compiled_programs_if_crowded
     from safeswarm.safety import SafetyConfig
     from safeswarm.scenario import load
 
     out = []
     for name in scenarios:
+        release_compiled_programs_if_crowded()
         policy = f"pretrained:{name}"
         if not _available(policy):
             out.append({"scenario": name, "engine": "–", "policy": policy, "summary": None,
