@@ -154,9 +154,7 @@ def test_mappo_learns_to_land_one_drone_within_minutes(tmp_path):
     untrained = train(sc, replace(cfg, updates=1), SafetyConfig(), tmp_path / "before", progress=False)
     history = train(sc, cfg, SafetyConfig(), tmp_path / "run", progress=False)
     env = LandingEnv(sc, 200, SafetyConfig())
-    # The policies' weights go in as arguments of one compiled program, not as constants of
-    # two: in the full suite, compiling the trained policy's program with its weights folded in
-    # crashed XLA (a segmentation fault in its compiler, three CI runs).
+    # The policies' weights go in as arguments of one compiled program, not as constants of two.
     fly = Fly()
     before = run_episodes(env, fly, 200, seed=5, progress=False, params=_policy_tree(tmp_path / "before", env, fly))
     after = run_episodes(env, fly, 200, seed=5, progress=False, params=_policy_tree(tmp_path / "run", env, fly))

@@ -72,11 +72,17 @@ def test_landed_drone_rides_a_moving_pad():
             break
     assert int(s.status[0, 0]) == LANDED
     offset = np.asarray(world.drone_pos(s) - s.pad_pos)[0, 0, :2]
-    for _ in range(60):
+    pad_vel = []
+    half_period_s = np.pi * 0.5 / 0.2  # amplitude / top speed: the pad turns once in any such span
+    for _ in range(int(sc.policy_hz * (half_period_s + 0.5))):
         s, _ = world.step(s, jnp.zeros((1, 1, 3)))
         np.testing.assert_allclose(np.asarray(world.drone_pos(s) - s.pad_pos)[0, 0, :2], offset, atol=1e-5)
         np.testing.assert_allclose(np.asarray(world.drone_vel(s))[0, 0], np.asarray(s.pad_vel)[0, 0], atol=1e-5)
-    assert float(jnp.linalg.norm(s.pad_vel[0, 0])) == pytest.approx(0.2, abs=1e-5)
+        pad_vel.append(np.asarray(s.pad_vel)[0, 0, :2])
+    pad_vel = np.array(pad_vel)
+    speed = np.linalg.norm(pad_vel, axis=-1)
+    assert speed.max() <= 0.2 + 1e-5 and speed.max() > 0.1  # a sinusoid with top speed 0.2 m/s
+    assert (pad_vel @ pad_vel[0]).min() < 0  # the pad reversed, and the drone stayed on it
 
 
 @pytest.fixture(scope="module")

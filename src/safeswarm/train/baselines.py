@@ -41,13 +41,17 @@ EVAL_EPISODES = 256
 
 def make_algo(cfg: TrainConfig, env: SingleDroneLanding):
     """rejax's PPO or TD3 for `cfg`, with tanh hidden layers and observation normalisation (so
-    its actor is our actor). One chunk of training = worlds × rollout environment steps."""
+    its actor is our actor). One chunk of training = worlds × rollout environment steps.
+
+    Rewards are scaled by their running return's spread, as MAPPO normalises its value targets:
+    the touchdown bonuses make unscaled returns of order 100, and a critic fitting those under
+    gradient clipping lags far behind the actor."""
     from rejax import PPO, TD3
 
     chunk = cfg.worlds * cfg.rollout
     common = dict(env=env, total_timesteps=chunk, eval_freq=chunk, skip_initial_evaluation=True,
                   learning_rate=cfg.lr, gamma=cfg.gamma, max_grad_norm=cfg.max_grad_norm,
-                  normalize_observations=True)
+                  normalize_observations=True, normalize_rewards=True)
     if cfg.algo == "ppo":
         return PPO.create(**common, num_envs=cfg.worlds, num_steps=cfg.rollout, num_epochs=cfg.epochs,
                           num_minibatches=cfg.minibatches, gae_lambda=cfg.gae_lambda, clip_eps=cfg.clip,
