@@ -30,13 +30,13 @@ def _perturbed(algo, ts, key):
 def test_rejax_actor_converts_exactly_into_our_policy_format(tmp_path, kind):
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.policies.learned import load_policy, numpy_policy
-    from safeswarm.train.baselines import make_algo, save_policy
+    from safeswarm.train.baselines import init_state, make_algo, save_policy
 
     sc = load("obstacles")
     env = SingleDroneLanding(sc, SafetyConfig())
     cfg = TrainConfig(algo=kind, worlds=4, rollout=8, minibatches=2, epochs=1).validate()
     algo = make_algo(cfg, env)
-    ts = _perturbed(algo, algo.init_state(jax.random.key(0)), jax.random.key(1))
+    ts = _perturbed(algo, init_state(algo, jax.random.key(0)), jax.random.key(1))
     save_policy(tmp_path, algo, ts, sc, cfg, env.env.obs_size)
 
     # Real observations (the raw local observation and the close-up pad view rejax reads).

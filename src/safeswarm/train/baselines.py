@@ -63,6 +63,16 @@ def make_algo(cfg: TrainConfig, env: SingleDroneLanding):
                       buffer_size=max(131_072, 4 * chunk), fill_buffer=min(8_192, 4 * chunk))
 
 
+def init_state(algo, key):
+    """rejax's initial train state with float reward statistics: rejax 0.1.3 starts them as the
+    Python ints 0 and 1, and its own training scan then refuses the int32 carry it gets back
+    as float32."""
+    ts = algo.init_state(key)
+    rms = ts.rew_rms_state
+    return ts.replace(rew_rms_state=rms.replace(mean=jnp.asarray(rms.mean, jnp.float32),
+                                                var=jnp.asarray(rms.var, jnp.float32)))
+
+
 def _dense(p) -> tuple[jax.Array, jax.Array]:
     return jnp.asarray(p["kernel"]), jnp.asarray(p["bias"])
 
@@ -134,7 +144,7 @@ def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | No
     env = SingleDroneLanding(sc, safety)  # refuses a scenario with more than one drone
     prepare_folder(sc, cfg, safety, out)
     algo = make_algo(cfg, env)
-    ts = algo.init_state(jax.random.key(cfg.seed))
+    ts = init_state(algo, jax.random.key(cfg.seed))
     log_path = out / "metrics.jsonl"
     history: list[dict] = []
     start = 0
