@@ -59,6 +59,35 @@ def test_rejax_actor_converts_exactly_into_our_policy_format(tmp_path, kind):
         np.testing.assert_allclose(got_np[0], want, atol=1e-4)
 
 
+def test_our_policy_converts_back_into_rejax_ppo_and_starts_a_run_flying_as_it_did(tmp_path):
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.policies import resolve
+    from safeswarm.policies.learned import read_policy
+    from safeswarm.train.baselines import from_policy_tree, init_state, make_algo, save_policy, start_actor_from
+
+    sc = load("obstacles")
+    env = SingleDroneLanding(sc, SafetyConfig())
+    cfg = TrainConfig(algo="ppo", worlds=4, rollout=8, minibatches=2, epochs=1).validate()
+    algo = make_algo(cfg, env)
+    fresh = init_state(algo, jax.random.key(0))
+    ts = _perturbed(algo, fresh, jax.random.key(1))
+    save_policy(tmp_path / "a", algo, ts, sc, cfg, env.env.obs_size)
+    lenv = LandingEnv(sc, 3, SafetyConfig())
+    _, obs = lenv.reset(jax.random.key(3))
+    want = resolve(str(tmp_path / "a"), lenv)(jax.random.key(0), obs.local)
+
+    back = from_policy_tree(algo, fresh, read_policy(tmp_path / "a", lenv)[0], env.env.obs_size)
+    save_policy(tmp_path / "b", algo, back, sc, cfg, env.env.obs_size)
+    np.testing.assert_allclose(resolve(str(tmp_path / "b"), lenv)(jax.random.key(0), obs.local), want, atol=1e-5)
+
+    # As a run's start (inputs the policy saw vary here, so nothing is masked): flies the same.
+    started = start_actor_from(tmp_path / "a", algo, fresh, lenv, cfg)
+    save_policy(tmp_path / "c", algo, started, sc, cfg, env.env.obs_size)
+    np.testing.assert_allclose(resolve(str(tmp_path / "c"), lenv)(jax.random.key(0), obs.local), want, atol=1e-5)
+    with pytest.raises(SafeSwarmError, match="only PPO"):
+        start_actor_from(tmp_path / "a", algo, fresh, lenv, TrainConfig(algo="td3").validate())
+
+
 def test_single_agent_learners_refuse_a_swarm(tmp_path):
     from safeswarm.train.baselines import check_single_agent
 
@@ -95,3 +124,25 @@ def test_a_baseline_run_resumes_where_it_stopped_and_its_policy_flies(tmp_path):
     _, obs = env.reset(jax.random.key(0))
     act = resolve(str(tmp_path), env)(jax.random.key(1), obs.local)
     assert act.shape == (2, 4, 3) and bool(jnp.all(jnp.abs(act) <= sc.max_speed + 1e-6))
+
+
+def test_rejax_ppo_learns_to_land_one_drone_within_minutes(tmp_path):
+    """rejax's PPO from a fresh actor to landing on `single`, through the safety layer: our
+    evaluator flies the converted policy on held-out episodes before training and after 70
+    updates of 512 x 32 steps (under three minutes here)."""
+    from dataclasses import replace
+
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.evaluation.runner import run_episodes
+    from safeswarm.policies import resolve
+    from safeswarm.train.baselines import train_single_agent
+
+    sc = load("single")
+    cfg = TrainConfig(algo="ppo", worlds=512, rollout=32, updates=70, checkpoint_every=70, lr=3e-4).validate()
+    train_single_agent(sc, replace(cfg, updates=1), SafetyConfig(), tmp_path / "before", progress=False)
+    history = train_single_agent(sc, cfg, SafetyConfig(), tmp_path / "run", progress=False)
+    env = LandingEnv(sc, 200, SafetyConfig())
+    before = run_episodes(env, resolve(str(tmp_path / "before"), env), 200, seed=5, progress=False)
+    after = run_episodes(env, resolve(str(tmp_path / "run"), env), 200, seed=5, progress=False)
+    assert before["success"].mean() <= 0.1
+    assert after["success"].mean() >= 0.8, (after["success"].mean(), history[-1])

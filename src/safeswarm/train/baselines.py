@@ -105,6 +105,40 @@ def to_policy_tree(algo, ts, obs_size: int) -> tuple[dict, list[int], str]:
     return {"actor": {"params": {"MLP_0": mlp, "log_std": log_std}}, "obs_stats": stats}, hidden, squash
 
 
+def from_policy_tree(algo, ts, tree: dict, obs_size: int):
+    """`ts` with rejax PPO's actor and observation normaliser set to our policy tree: the
+    inverse of `to_policy_tree`. The close-up pad view, which ours reads raw, gets rejax's
+    normaliser at mean 0 and variance 1, so the first layer carries over unchanged."""
+    mlp = tree["actor"]["params"]["MLP_0"]
+    layers = [mlp[f"Dense_{i}"] for i in range(len(mlp))]
+    params = {"features": {f"Dense_{i}": dict(layer) for i, layer in enumerate(layers[:-1])},
+              "action_mean": dict(layers[-1]), "action_log_std": tree["actor"]["params"]["log_std"]}
+    stats = tree["obs_stats"]
+    fine = ts.obs_rms_state.mean.shape[0] - obs_size
+    # rejax divides by sqrt(var + 1e-8): a variance of 1 - 1e-8 makes that exactly 1.
+    rms = ts.obs_rms_state.replace(mean=jnp.concatenate([stats.mean, jnp.zeros(fine)]),
+                                   var=jnp.concatenate([stats.var, jnp.full(fine, 1.0 - 1e-8)]),
+                                   count=jnp.asarray(stats.count, jnp.float32))
+    actor = ts.actor_ts.replace(params={"params": params})
+    return ts.replace(actor_ts=actor, obs_rms_state=rms)
+
+
+def start_actor_from(folder: Path, algo, ts, env: LandingEnv, cfg: TrainConfig):
+    """rejax PPO's train state with the actor and normaliser of the PPO policy in `folder` (a
+    curriculum: e.g. `single`, then `obstacles`); the critic and the optimisers start afresh."""
+    from safeswarm.policies.learned import read_policy
+    from safeswarm.train.run import ignoring_unseen_inputs
+
+    tree, meta = read_policy(folder, env)
+    if cfg.algo != "ppo" or meta.get("algo") != "ppo":
+        raise SafeSwarmError(f"init_actor {folder}: a single-agent run starts only PPO from a PPO policy "
+                             f"(this run: {cfg.algo}, the policy: {meta.get('algo')})")
+    if list(meta["hidden"]) != list(cfg.hidden):
+        raise SafeSwarmError(f"init_actor {folder}: its actor has hidden {meta['hidden']}; "
+                             f"this run needs {list(cfg.hidden)}")
+    return from_policy_tree(algo, ts, ignoring_unseen_inputs(tree), env.obs_size)
+
+
 def save_policy(out: Path, algo, ts, sc: Scenario, cfg: TrainConfig, obs_size: int) -> None:
     tree, hidden, squash = to_policy_tree(algo, ts, obs_size)
     meta = {"kind": "policy", "scenario": sc.name, "obs_size": obs_size, "k_obstacles": sc.sensing.k_obstacles,
@@ -145,6 +179,8 @@ def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | No
     prepare_folder(sc, cfg, safety, out)
     algo = make_algo(cfg, env)
     ts = init_state(algo, jax.random.key(cfg.seed))
+    if cfg.init_actor:
+        ts = start_actor_from(Path(cfg.init_actor), algo, ts, env.env, cfg)
     log_path = out / "metrics.jsonl"
     history: list[dict] = []
     start = 0
@@ -191,4 +227,6 @@ def check_single_agent(sc: Scenario, cfg: TrainConfig) -> None:
                              f"{sc.name} has {sc.n_drones} (try --scenario obstacles)")
     if cfg.algo in SINGLE_AGENT and cfg.barriernet:
         raise SafeSwarmError(f"--algo {cfg.algo}: BarrierNet gains are MAPPO's")
+    if cfg.algo == "td3" and cfg.init_actor:
+        raise SafeSwarmError("--algo td3: --init-actor starts PPO runs only (TD3's actor is rejax's own 64 x 64)")
 

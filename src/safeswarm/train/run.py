@@ -57,10 +57,15 @@ def start_actor_from(folder: Path, learner, env: LandingEnv, cfg: TrainConfig):
     if tuple(meta["hidden"]) != tuple(cfg.hidden) or bool(meta["barriernet"]) != cfg.barriernet:
         raise SafeSwarmError(f"init_actor {folder}: its actor has hidden {meta['hidden']} and barriernet "
                              f"{meta['barriernet']}; this run needs {list(cfg.hidden)} and {cfg.barriernet}")
-    # Inputs the policy never saw vary (e.g. obstacles, for a policy learned without any): their
-    # running variance is ~0, and normalised by it they would arrive as +-10. They start at unit
-    # scale, and the first layer starts ignoring them, so the policy flies as it did and learns
-    # to use them. The optimiser starts afresh.
+    tree = ignoring_unseen_inputs(tree)  # the optimiser starts afresh
+    return learner.replace(params=learner.params.replace(actor=tree["actor"]), obs_stats=tree["obs_stats"])
+
+
+def ignoring_unseen_inputs(tree: dict) -> dict:
+    """A policy tree ({"actor", "obs_stats"}) made to start a run on a scenario with inputs it
+    never saw vary (e.g. obstacles, for a policy learned without any): their running variance
+    is ~0, and normalised by it they would arrive as +-10. They start at unit scale, and the
+    first layer starts ignoring them, so the policy flies as it did and learns to use them."""
     stats = tree["obs_stats"]
     unseen = stats.var < 1e-6
     stats = stats.replace(mean=jnp.where(unseen, 0.0, stats.mean), var=jnp.where(unseen, 1.0, stats.var))
@@ -68,7 +73,7 @@ def start_actor_from(folder: Path, learner, env: LandingEnv, cfg: TrainConfig):
     first = actor["params"]["MLP_0"]["Dense_0"]
     keep = jnp.concatenate([~unseen, jnp.ones(first["kernel"].shape[0] - unseen.shape[0], bool)])
     first["kernel"] = first["kernel"] * keep[:, None]
-    return learner.replace(params=learner.params.replace(actor=actor), obs_stats=stats)
+    return {**tree, "actor": actor, "obs_stats": stats}
 
 
 def prepare_folder(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path) -> None:
