@@ -4,6 +4,7 @@ import json
 import os
 import shutil
 import subprocess
+from pathlib import Path
 
 import pytest
 
@@ -60,3 +61,65 @@ def test_significance_needs_disjoint_intervals():
     suite._mark_significance(rows)
     assert rows[1].significant["success_ci95"] is True
     assert rows[1].significant["precision_ci95"] is False  # no interval: never significant
+
+
+def test_train_plan_retrains_each_shipped_policy_once_in_dependency_order(tmp_path):
+    from safeswarm.report.recipes import plan
+
+    names = suite.shipped_names()
+    assert {"static", "moving", "crowd", "ppo", "ppo-cbf"} <= set(names)
+    steps, folders = plan(names, tmp_path, max_updates=3)
+    outs = [s.out for s in steps]
+    assert len(outs) == len(set(outs))  # the PPO baselines' shared `single` run is trained once
+    runs = tmp_path / "runs"
+    assert all(o.parent == runs for o in outs) and set(folders.values()) <= set(outs)
+    for step in steps:
+        argv = list(step.argv)
+        assert argv[0] == "train" and argv[argv.index("--out") + 1] == str(step.out)
+        assert int(argv[argv.index("--updates") + 1]) <= 3
+        if "--init-actor" in argv:  # starts from a run an earlier step trains
+            start = Path(argv[argv.index("--init-actor") + 1])
+            assert start in outs[: outs.index(step.out)]
+    by_out = {s.out: list(s.argv) for s in steps}
+    static = by_out[folders["static"]]
+    assert static[static.index("--init-actor") + 1] == str(folders["single"])
+    for name in ("moving", "crowd"):
+        argv = by_out[folders[name]]
+        assert argv[argv.index("--init-actor") + 1] == str(folders["static"])
+    ppo = by_out[folders["ppo"]]
+    assert ppo[ppo.index("--safety") + 1] == "none" and ppo[ppo.index("--algo") + 1] == "ppo"
+    uncapped, _ = plan(["single"], tmp_path)
+    argv = list(uncapped[0].argv)
+    assert argv[argv.index("--updates") + 1] == "160"  # the recorded command, unchanged
+
+
+@pytest.mark.parametrize("command, message", [
+    ("", "records no training command"),
+    ("safeswarm eval --policy apf", "is not `safeswarm train"),
+    ("safeswarm train --scenario single --init-actor pretrained:b", "starts from itself"),
+    ("safeswarm train --scenario single --init-actor runs/elsewhere", "which its command does not train"),
+])
+def test_train_plan_refuses_recipes_it_cannot_follow(tmp_path, command, message):
+    from safeswarm.errors import SafeSwarmError
+    from safeswarm.report.recipes import plan
+
+    recipes = {"a": command, "b": "safeswarm train --scenario single --init-actor pretrained:a"}
+    with pytest.raises(SafeSwarmError, match=message):
+        plan(["a"], tmp_path, origin_of=lambda n: {"command": recipes[n]})
+
+
+def test_train_step_runs_as_a_training_run_whose_policy_flies(tmp_path):
+    import jax
+
+    from safeswarm.env import LandingEnv
+    from safeswarm.policies import resolve
+    from safeswarm.report.recipes import plan, run
+    from safeswarm.scenario import load
+
+    steps, folders = plan(["single"], tmp_path, max_updates=1)
+    run(steps, progress=False)
+    metrics = [json.loads(line) for line in (folders["single"] / "metrics.jsonl").read_text().splitlines()]
+    assert [m["update"] for m in metrics] == [1]
+    env = LandingEnv(load("single"), 2)
+    _, obs = env.reset(jax.random.key(0))
+    assert resolve(str(folders["single"]), env)(jax.random.key(1), obs.local).shape == (2, 1, 3)

@@ -122,16 +122,23 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from safeswarm.report import suite
 
     t0 = time.perf_counter()
-    if args.train:
-        raise SafeSwarmError("--train: training the whole suite is not built yet; train each method with "
-                             "`safeswarm train` (the shipped policies' commands are in their origin.json)")
+    if args.train_updates is not None and not args.train:
+        raise SafeSwarmError("--train-updates: only with --train")
     out = _out_folder(args.out)
+    trained = None
+    if args.train:
+        from safeswarm.report import recipes
+
+        steps, folders = recipes.plan(suite.shipped_names(), out, args.train_updates)
+        print(f"reproduce --train: {len(steps)} training runs under {out / 'runs'} (rerun to resume)")
+        recipes.run(steps, progress=not args.quiet)
+        trained = {f"pretrained:{name}": str(folder) for name, folder in folders.items()}
     episodes = args.episodes or (200 if args.quick else 1000)
     print(f"reproduce: {episodes} episodes per method and scenario, seed {args.seed}")
-    rows = suite.evaluate_suite(episodes, args.seed, args.batch, progress=not args.quiet)
+    rows = suite.evaluate_suite(episodes, args.seed, args.batch, progress=not args.quiet, trained=trained)
     pb_episodes = args.pybullet_episodes if args.pybullet_episodes is not None else (10 if args.quick else 200)
     engines = (suite.evaluate_engines(pb_episodes, args.seed, min(args.batch, episodes), args.workers,
-                                      progress=not args.quiet)
+                                      progress=not args.quiet, trained=trained)
                if pb_episodes > 0 else None)
     images = suite.figures(out, rows, args.seed, animate=not args.no_animation, progress=not args.quiet)
     md, page = suite.write_report(out, rows, images, suite.command_line(), episodes, args.seed,
@@ -378,7 +385,11 @@ def build_parser() -> argparse.ArgumentParser:
     rp2.add_argument("--out", default="report", help="report folder (default: report/)")
     rp2.add_argument("--quick", action="store_true", help="200 episodes per row instead of 1,000")
     rp2.add_argument("--episodes", type=_positive_int, help="episodes per row (overrides --quick)")
-    rp2.add_argument("--train", action="store_true", help="train every method first (not built yet)")
+    rp2.add_argument("--train", action="store_true", help="first retrain every shipped policy the suite flies, "
+                     "from the command in its origin.json, under OUT/runs/ (hours on a laptop CPU; rerun to "
+                     "resume), and fly those instead")
+    rp2.add_argument("--train-updates", type=_positive_int, help="with --train: cap every training run at this "
+                     "many updates (a smoke run of the pipeline; its policies are undertrained)")
     rp2.add_argument("--seed", type=int, default=0, help="evaluation seed (default: 0)")
     rp2.add_argument("--batch", type=_positive_int, default=1000, help="episodes run at once (default: 1000)")
     rp2.add_argument("--pybullet-episodes", type=int, help="episodes of SafeSwarm in PyBullet per scenario, beside "

@@ -67,8 +67,19 @@ def _available(policy: str) -> bool:
     return not policy.startswith(PREFIX) or policy[len(PREFIX):] in available()
 
 
+def shipped_names(methods=METHODS, scenarios=SCENARIOS) -> list[str]:
+    """The shipped policies the suite flies (what `reproduce --train` retrains)."""
+    from safeswarm.policies.pretrained import PREFIX
+
+    specs = [m.policy.format(scenario=s) for s in scenarios for m in methods if s in m.scenarios]
+    specs += [f"pretrained:{s}" for s in ENGINE_SCENARIOS]
+    return list(dict.fromkeys(p[len(PREFIX):] for p in specs if p.startswith(PREFIX) and _available(p)))
+
+
 def evaluate_suite(episodes: int, seed: int, batch: int, progress: bool = True, methods=METHODS,
-                   scenarios=SCENARIOS) -> list[Row]:
+                   scenarios=SCENARIOS, trained: dict[str, str] | None = None) -> list[Row]:
+    """Every method on every scenario it is for. `trained`: `pretrained:NAME` -> a run folder
+    to fly instead (`reproduce --train`)."""
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.evaluation.runner import run_episodes
     from safeswarm.evaluation.summary import summarize
@@ -85,6 +96,7 @@ def evaluate_suite(episodes: int, seed: int, batch: int, progress: bool = True, 
                 continue
             release_compiled_programs_if_crowded()
             policy = m.policy.format(scenario=name)
+            policy = (trained or {}).get(policy, policy)
             if not _available(policy):
                 rows.append(Row(m, name, note=f"not shipped ({policy})"))
                 continue
@@ -102,7 +114,7 @@ ENGINE_SCENARIOS = ("static", "moving")
 
 
 def evaluate_engines(episodes: int, seed: int, batch: int, workers: int = 1, progress: bool = True,
-                     scenarios=ENGINE_SCENARIOS) -> list[dict]:
+                     scenarios=ENGINE_SCENARIOS, trained: dict[str, str] | None = None) -> list[dict]:
     """SafeSwarm's shipped policy on the same first `episodes` held-out episodes in the fast
     simulator and in PyBullet: one entry per scenario and engine. `batch`: the fast simulator's
     worlds (pass the suite's, and its compiled program is reused; extra worlds are dropped)."""
@@ -119,6 +131,7 @@ def evaluate_engines(episodes: int, seed: int, batch: int, workers: int = 1, pro
     for name in scenarios:
         release_compiled_programs_if_crowded()
         policy = f"pretrained:{name}"
+        policy = (trained or {}).get(policy, policy)
         if not _available(policy):
             out.append({"scenario": name, "engine": "–", "policy": policy, "summary": None,
                         "note": f"not shipped ({policy})"})
@@ -306,7 +319,7 @@ def figures(out: Path, rows: list[Row], seed: int, animate: bool = True, progres
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.evaluation.record import record
     from safeswarm.policies import resolve
-    from safeswarm.policies.pretrained import PREFIX, policy_folder
+    from safeswarm.policies.pretrained import policy_folder
     from safeswarm.report.training import training_figure
     from safeswarm.report.trajectories import animate_top_down, plot_3d
     from safeswarm.safety import SafetyConfig
@@ -316,11 +329,11 @@ def figures(out: Path, rows: list[Row], seed: int, animate: bool = True, progres
     img.mkdir(parents=True, exist_ok=True)
     images: list[tuple[str, Path]] = []
     for r in rows:
-        if r.method.key == "safeswarm" and r.summary is not None and r.note.startswith(PREFIX):
+        if r.method.key == "safeswarm" and r.summary is not None:
             run = policy_folder(r.note)
             if (run / "metrics.jsonl").is_file():
                 path = training_figure(run, img / f"training-{r.scenario}.png")
-                images.append((f"Training of the shipped {r.scenario} policy: agent reward, value loss, "
+                images.append((f"Training of the {r.scenario} policy ({r.note}): agent reward, value loss, "
                                f"episode success and collision rate", path))
     scenarios = list(dict.fromkeys(r.scenario for r in rows))
     animated = "crowd" if "crowd" in scenarios else (scenarios[0] if scenarios else None)
