@@ -101,7 +101,7 @@ def run(steps: list[Step], progress: bool = True) -> None:
         argv = list(step.argv) + ([] if progress else ["--quiet"])
         if progress:
             print(f"  train {i}/{len(steps)}: safeswarm {shlex.join(step.argv)}", flush=True)
-        done = subprocess.run([sys.executable, "-m", "safeswarm", *argv],
+        done = subprocess.run([sys.executable, "-m", "safeswarm", *argv], check=False,
                               stdout=None if progress else subprocess.DEVNULL)
         if done.returncode != 0:
             raise SafeSwarmError(f"--train: step {i} failed (exit {done.returncode}): safeswarm {shlex.join(step.argv)}")
