@@ -84,8 +84,8 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
     assert err.count("\n") == 1 and "no such shipped policy" in err
     assert main(["record", "--scenario", "nowhere", "--out", str(tmp_path / "rec")]) == 2
     assert "unknown name" in capsys.readouterr().err
-    assert main(["reproduce", "--train", "--out", str(tmp_path / "rep")]) == 2
-    assert "not built yet" in capsys.readouterr().err
+    assert main(["reproduce", "--train-updates", "2", "--out", str(tmp_path / "rep")]) == 2
+    assert "only with --train" in capsys.readouterr().err
     a_file = tmp_path / "a-file"
     a_file.write_text("mine")
     assert main(["record", "--scenario", "single", "--out", str(a_file)]) == 2
