@@ -88,6 +88,17 @@ def test_our_policy_converts_back_into_rejax_ppo_and_starts_a_run_flying_as_it_d
         start_actor_from(tmp_path / "a", algo, fresh, lenv, TrainConfig(algo="td3").validate())
 
 
+def test_a_refused_start_policy_leaves_no_run_folder(tmp_path):
+    from safeswarm.policies.pretrained import folder
+    from safeswarm.train.baselines import train_single_agent
+
+    cfg = TrainConfig(algo="ppo", worlds=4, rollout=8, minibatches=2, epochs=1, updates=1,
+                      init_actor=str(folder("static"))).validate()  # MAPPO's policy, not PPO's
+    with pytest.raises(SafeSwarmError, match="only PPO"):
+        train_single_agent(load("obstacles"), cfg, SafetyConfig(), tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()
+
+
 def test_single_agent_learners_refuse_a_swarm(tmp_path):
     from safeswarm.train.baselines import check_single_agent
 

@@ -216,3 +216,12 @@ def test_init_actor_starts_from_another_policy_and_ignores_inputs_it_never_saw(t
     assert np.all(np.asarray(started.obs_stats.var)[unseen] == 1.0)
     with pytest.raises(SafeSwarmError, match="hidden"):
         start_actor_from(tmp_path / "single", learner, env, replace(cfg, hidden=(8,)))
+
+
+def test_a_refused_start_policy_leaves_no_run_folder(tmp_path):
+    from safeswarm.policies.pretrained import folder
+
+    cfg = replace(TINY, init_actor=str(folder("single"))).validate()  # its actor is wider than TINY's
+    with pytest.raises(SafeSwarmError, match="hidden"):
+        train(load("single"), cfg, None, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()

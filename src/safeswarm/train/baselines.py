@@ -173,14 +173,15 @@ def _evaluator(sc: Scenario, safety: SafetyConfig | None, algo, ts, episodes: in
 def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path,
                        progress: bool = True, stop_after: int | None = None) -> list[dict]:
     """Run (or resume) `cfg.updates` chunks of rejax's PPO or TD3 in `out`."""
-    from safeswarm.train.run import prepare_folder
+    from safeswarm.train.run import check_init_actor, prepare_folder
 
+    check_init_actor(cfg)
     env = SingleDroneLanding(sc, safety)  # refuses a scenario with more than one drone
-    prepare_folder(sc, cfg, safety, out)
     algo = make_algo(cfg, env)
     ts = init_state(algo, jax.random.key(cfg.seed))
     if cfg.init_actor:
         ts = start_actor_from(Path(cfg.init_actor), algo, ts, env.env, cfg)
+    prepare_folder(sc, cfg, safety, out)
     log_path = out / "metrics.jsonl"
     history: list[dict] = []
     start = 0

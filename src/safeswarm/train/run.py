@@ -76,11 +76,15 @@ def ignoring_unseen_inputs(tree: dict) -> dict:
     return {**tree, "actor": actor, "obs_stats": stats}
 
 
-def prepare_folder(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path) -> None:
-    """The run folder with its resolved config; refuses a folder that holds another run."""
+def check_init_actor(cfg: TrainConfig) -> None:
+    """Refuse a start policy that is not there, before anything is built or written."""
     if cfg.init_actor and not (Path(cfg.init_actor) / "policy.json").is_file():
-        # Checked before the run folder is made, so a typo leaves nothing behind.
         raise SafeSwarmError(f"init_actor {cfg.init_actor}: no policy.json there (a run folder or pretrained:NAME)")
+
+
+def prepare_folder(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path) -> None:
+    """The run folder with its resolved config; refuses a folder that holds another run. Called
+    once the start policy (if any) is accepted, so a refused start leaves no folder behind."""
     out.mkdir(parents=True, exist_ok=True)
     described = _describe(sc, cfg, safety)
     config_path = out / "config.json"
@@ -103,8 +107,7 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
     `stop_after`: end this call after that many updates (the run stays resumable), for tests.
     `stop_when(history)`: end this call, checkpointed, as soon as it returns True (benchmarks).
     """
-    prepare_folder(sc, cfg, safety, out)
-
+    check_init_actor(cfg)
     if cfg.devices > len(jax.devices()):
         raise SafeSwarmError(f"devices: {cfg.devices} asked, JAX has {len(jax.devices())} "
                              "(the CLI's --devices sets them up before JAX starts)")
@@ -113,6 +116,7 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
     rs = algo.init(jax.random.key(cfg.seed))
     if cfg.init_actor:
         rs = rs.replace(learner=start_actor_from(Path(cfg.init_actor), rs.learner, env, cfg))
+    prepare_folder(sc, cfg, safety, out)
     log_path = out / "metrics.jsonl"
     history: list[dict] = []
     if (out / "checkpoint.json").exists():
