@@ -13,7 +13,7 @@ from helpers import fixed
 from safeswarm.env.landing_env import LandingEnv
 from safeswarm.env.metrics import episode_metrics
 from safeswarm.evaluation.runner import episode_keys
-from safeswarm.pybullet.episodes import PybulletEpisodes
+from safeswarm.pybullet.episodes import CHUNK, PybulletEpisodes
 from safeswarm.world.world import FLYING
 
 MODELS = ("cf2x_L250", "cf2x_P250", "cf2x_T350", "cf21B_500")
@@ -152,14 +152,42 @@ def test_crash_into_an_obstacle_ends_the_flight_in_pybullet():
     assert m.collisions[0].tolist() == [False, True, False, False, False, False]  # drone_obstacle only
 
 
+def test_episodes_flown_side_by_side_are_the_episodes_flown_alone():
+    # In lockstep, one jitted call serves every episode's onboard chain and bookkeeping; each
+    # episode keeps its own PyBullet client, and a place whose episode ended takes the next.
+    # Alone or in a group (of another width, with places idle at the end) an episode must end
+    # the same way. Its figures may differ by float32 rounding of a
+    # differently vectorised program, grown over a closed-loop flight of hundreds of steps
+    # (measured: touchdowns 0.18 mm apart at most); 1 mm and one policy step leave room for
+    # that, a mixed-up episode or drone is centimetres and seconds off.
+    from safeswarm.safety.barriers import SafetyConfig
+    from safeswarm.scenario import load
+
+    sc = load("single")
+    alone = PybulletEpisodes(sc, "pretrained:single", SafetyConfig(), lockstep=1)
+    group = PybulletEpisodes(sc, "pretrained:single", SafetyConfig(), lockstep=4)
+    try:
+        a, b = alone.run(0, 6, 5), group.run(0, 6, 5)
+    finally:
+        alone.close()
+        group.close()
+    assert a["success"].all()
+    for k in ("success", "landed", "collisions", "steps"):
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    np.testing.assert_allclose(a["error"], b["error"], atol=1e-3)
+    np.testing.assert_allclose(a["time"], b["time"], atol=1.01 / sc.policy_hz)
+
+
 def test_ray_workers_give_the_serial_metrics():
     from safeswarm.pybullet.parallel import run_pybullet
     from safeswarm.safety.barriers import SafetyConfig
     from safeswarm.scenario import load
 
     sc = load("single")
-    serial = run_pybullet(sc, "pretrained:single", SafetyConfig(), 5, 3, workers=1, progress=False)
-    spread = run_pybullet(sc, "pretrained:single", SafetyConfig(), 5, 3, workers=2, progress=False)
+    # Two side by side, in chunks of CHUNK episodes: two chunks and a bit, over both workers.
+    episodes = 2 * CHUNK + 3
+    serial = run_pybullet(sc, "pretrained:single", SafetyConfig(), episodes, 3, workers=1, progress=False, lockstep=2)
+    spread = run_pybullet(sc, "pretrained:single", SafetyConfig(), episodes, 3, workers=2, progress=False, lockstep=2)
     assert serial["success"].all()
     for k in serial:
         np.testing.assert_array_equal(serial[k], spread[k], err_msg=k)

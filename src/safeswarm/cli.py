@@ -54,14 +54,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
     sc = load(args.scenario)
     check_feasible(sc)
     if args.backend == "pybullet":
+        from safeswarm.pybullet.episodes import LOCKSTEP
         from safeswarm.pybullet.parallel import run_pybullet
 
         metrics = run_pybullet(sc, args.policy, _safety(args.safety), args.episodes, args.seed, workers=args.workers,
-                               address=args.ray_address, gui=args.gui, progress=not args.quiet)
+                               address=args.ray_address, gui=args.gui, progress=not args.quiet,
+                               lockstep=args.lockstep or LOCKSTEP)
     else:
-        if args.workers != 1 or args.ray_address or args.gui:
-            raise SafeSwarmError("--workers/--ray-address/--gui: only with --backend pybullet (the jax backend "
-                                 "batches episodes instead)")
+        if args.workers != 1 or args.ray_address or args.gui or args.lockstep:
+            raise SafeSwarmError("--workers/--ray-address/--gui/--lockstep: only with --backend pybullet (the jax "
+                                 "backend batches episodes instead: --batch)")
         env = LandingEnv(sc, min(args.batch, args.episodes), _safety(args.safety))
         policy = resolve(args.policy, env)
         metrics = run_episodes(env, policy, args.episodes, args.seed, progress=not args.quiet)
@@ -181,16 +183,21 @@ def cmd_bench_pybullet(args: argparse.Namespace) -> int:
     sc = load(args.scenario)
     print(f"scenario {sc.name}, APF through the filter, {args.episodes} PyBullet episodes per row; "
           f"policy {sc.policy_hz} Hz, physics {sc.physics_hz} Hz ({sc.substeps} physics steps per control step)")
-    rows, same = bench_pybullet(sc, args.drones, args.workers, args.episodes, args.fast_worlds)
-    print(f"{'engine':>20} {'drones':>6} {'workers':>7} {'drone ctrl-steps/s':>19} {'swarm physics steps/s':>22}")
-    base = {}
+    rows, same = bench_pybullet(sc, args.drones, args.workers, args.episodes, args.fast_worlds,
+                                tuple(dict.fromkeys(args.lockstep)))
+    print(f"{'engine':>20} {'drones':>6} {'workers':>7} {'lockstep':>8} {'drone ctrl-steps/s':>19} "
+          f"{'swarm physics steps/s':>22}")
+    alone, one_worker = {}, {}
     for r in rows:
-        if r["engine"] == "pybullet" and r["workers"] == 1:
-            base[r["drones"]] = r["drone_steps_per_s"]
         speedup = ""
-        if r["engine"] == "pybullet" and r["workers"] > 1 and r["drones"] in base:
-            speedup = f"  {r['drone_steps_per_s'] / base[r['drones']]:.2f}x one worker"
-        print(f"{r['engine']:>20} {r['drones']:>6} {r['workers']:>7} {r['drone_steps_per_s']:>19,.0f} "
+        if r["engine"] == "pybullet" and r["workers"] == 1:
+            alone.setdefault(r["drones"], r["drone_steps_per_s"])  # the first width asked: the baseline
+            one_worker[(r["drones"], r["lockstep"])] = r["drone_steps_per_s"]
+            if r["drone_steps_per_s"] != alone[r["drones"]]:
+                speedup = f"  {r['drone_steps_per_s'] / alone[r['drones']]:.2f}x lockstep {args.lockstep[0]}"
+        elif r["engine"] == "pybullet" and (r["drones"], r["lockstep"]) in one_worker:
+            speedup = f"  {r['drone_steps_per_s'] / one_worker[(r['drones'], r['lockstep'])]:.2f}x one worker"
+        print(f"{r['engine']:>20} {r['drones']:>6} {r['workers']:>7} {r['lockstep']:>8} {r['drone_steps_per_s']:>19,.0f} "
               f"{r['physics_steps_per_s']:>22,.0f}{speedup}", flush=True)
     for (n, w), ok in same.items():
         print(f"{n} drones, {w} workers: metrics {'identical to' if ok else 'DIFFERENT from'} the serial run's")
@@ -255,11 +262,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from safeswarm.scenario import load
-    from safeswarm.train.config import TrainConfig
+    from safeswarm.train.config import TrainConfig, train_variant
     from safeswarm.train.run import train
     from safeswarm.world.layout import check_feasible
 
-    sc = load(args.scenario)
+    sc, safety = train_variant(load(args.scenario), args.algo, args.safety)
     check_feasible(sc)
     cfg = TrainConfig(algo=args.algo, seed=args.seed)
     overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "checkpoint_every", "devices",
@@ -269,14 +276,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         overrides["init_actor"] = str(policy_folder(args.init_actor))
     cfg = replace(cfg, **overrides).validate()
-    out = Path(args.out or f"runs/{sc.name}-{cfg.algo}-{args.safety}-s{cfg.seed}")
+    out = Path(args.out or f"runs/{sc.name}-{cfg.algo}-{safety}-s{cfg.seed}")
     if cfg.algo in ("ppo", "td3"):
         from safeswarm.train.baselines import check_single_agent, train_single_agent
 
         check_single_agent(sc, cfg)
-        history = train_single_agent(sc, cfg, _safety(args.safety), out, progress=not args.quiet)
+        history = train_single_agent(sc, cfg, _safety(safety), out, progress=not args.quiet)
     else:
-        history = train(sc, cfg, _safety(args.safety), out, progress=not args.quiet)
+        history = train(sc, cfg, _safety(safety), out, progress=not args.quiet)
     scored = [h for h in history if "success_rate" in h]
     if scored:
         last = scored[-1]
@@ -365,8 +372,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--safety", choices=["cbf", "none"], default="cbf",
                     help="the CBF safety filter between policy and drones, or none (default: cbf)")
     ev.add_argument("--backend", choices=["jax", "pybullet"], default="jax",
-                    help="jax: the batched fast simulator; pybullet: the same episodes in PyBullet, one at a "
-                         "time (default: jax)")
+                    help="jax: the batched fast simulator; pybullet: the same episodes in PyBullet, a few "
+                         "side by side per process (default: jax)")
+    ev.add_argument("--lockstep", type=_positive_int,
+                    help="pybullet: episodes flown side by side in each process, one PyBullet client each, "
+                         "the JAX parts batched (default: 32; the same width gives the same metrics)")
     ev.add_argument("--workers", type=_positive_int, default=1,
                     help="pybullet: episodes in parallel on this many Ray workers (default: 1, no Ray)")
     ev.add_argument("--ray-address", help="pybullet: join this Ray cluster (e.g. ray://host:10001 or auto) "
@@ -419,11 +429,13 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Train in a run folder: config.json, metrics.jsonl, atomic checkpoints "
                                     "(plain arrays + JSON), policy.json. Run the same command again to resume.")
     tr.add_argument("--scenario", **SCENARIO_ARG)
-    tr.add_argument("--algo", choices=["mappo", "ippo", "ppo", "td3"], default="mappo",
-                    help="mappo (centralised critic), ippo (local critic), or the single-agent baselines ppo and "
+    tr.add_argument("--algo", choices=["mappo", "ippo", "marlander", "ppo", "td3"], default="mappo",
+                    help="mappo (centralised critic), ippo (local critic), marlander (MAPPO with no safety layer "
+                         "at up to 3 m/s, as MARLander), or the single-agent baselines ppo and "
                          "td3 (rejax's; one-drone scenarios such as obstacles; an update is worlds x rollout "
                          "steps) (default: mappo)")
-    tr.add_argument("--safety", **SAFETY_ARG)
+    tr.add_argument("--safety", choices=["cbf", "none"],
+                    help="safety layer between policy and drone (default: cbf; none for --algo marlander)")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--out", help="run folder (default: runs/SCENARIO-ALGO-SAFETY-sSEED)")
     tr.add_argument("--worlds", type=_positive_int, help="environments at once (default: 1024)")
@@ -473,7 +485,11 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--scenario", **SCENARIO_ARG)
     bp.add_argument("--drones", type=_positive_int, nargs="+", default=[1, 4], help="swarm sizes (default: 1 4)")
     bp.add_argument("--workers", type=_positive_int, nargs="+", default=[1, 2], help="Ray workers (default: 1 2)")
-    bp.add_argument("--episodes", type=_positive_int, default=16, help="PyBullet episodes per row (default: 16)")
+    bp.add_argument("--episodes", type=_positive_int, default=64,
+                    help="PyBullet episodes per row (default: 64: two chunks, one per worker)")
+    bp.add_argument("--lockstep", type=_positive_int, nargs="+", default=[1, 32],
+                    help="episodes flown side by side per process, each width a row; the first is the baseline "
+                         "and Ray rows use the widest (default: 1 32)")
     bp.add_argument("--fast-worlds", type=_positive_int, default=1024, help="fast-simulator batch (default: 1024)")
     bp.add_argument("--json", help="also write the rows to this JSON file")
     bp.set_defaults(func=cmd_bench_pybullet)

@@ -1,5 +1,6 @@
 """`safeswarm bench pybullet`: drone control-steps per second of the PyBullet backend (1 and N
-drones, 1 and W Ray workers) beside the fast simulator evaluating the same scenario, same run.
+drones, episodes one at a time and in lockstep, 1 and W Ray workers) beside the fast simulator
+evaluating the same scenario, same run.
 
 A drone control-step is one drone advanced by one policy step (1/policy_hz, with
 physics_hz/policy_hz physics steps inside), counted for every drone of the swarm at every step
@@ -19,10 +20,10 @@ def _steps(metrics, n: int) -> int:
     return int(metrics["steps"].sum()) * n
 
 
-def bench_serial(sc, episodes: int, seed: int = 0) -> dict:
+def bench_serial(sc, episodes: int, lockstep: int, seed: int = 0) -> dict:
     from safeswarm.pybullet.episodes import PybulletEpisodes
 
-    runner = PybulletEpisodes(sc, "apf", SafetyConfig())
+    runner = PybulletEpisodes(sc, "apf", SafetyConfig(), lockstep=lockstep)
     try:
         runner.run(0, 1, seed + 1)  # compile
         t = time.perf_counter()
@@ -33,12 +34,12 @@ def bench_serial(sc, episodes: int, seed: int = 0) -> dict:
     return {"seconds": dt, "drone_steps": _steps(m, sc.n_drones), "metrics": m}
 
 
-def bench_ray(sc, episodes: int, workers: int, seed: int = 0) -> dict:
+def bench_ray(sc, episodes: int, workers: int, lockstep: int, seed: int = 0) -> dict:
     from safeswarm.pybullet.parallel import RayPool
 
-    pool = RayPool(sc, "apf", SafetyConfig(), workers)
+    pool = RayPool(sc, "apf", SafetyConfig(), workers, lockstep=lockstep)
     try:
-        pool.run(workers, seed + 1, progress=False)  # compile in every worker
+        pool.run(workers * lockstep, seed + 1, progress=False)  # compile in every worker
         t = time.perf_counter()
         m = pool.run(episodes, seed, progress=False)
         dt = time.perf_counter() - t
@@ -61,27 +62,33 @@ def bench_fast(sc, worlds: int, seed: int = 0) -> dict:
     return {"seconds": dt, "drone_steps": _steps(m, sc.n_drones), "metrics": m}
 
 
-def bench_pybullet(sc, drones: list[int], workers: list[int], episodes: int, fast_worlds: int = 1024):
-    """Rows of (engine, drones, workers, drone control-steps/s, physics steps/s of the swarm),
-    and for each swarm size whether the parallel runs gave exactly the serial metrics."""
+def bench_pybullet(sc, drones: list[int], workers: list[int], episodes: int, fast_worlds: int = 1024,
+                   locksteps: tuple[int, ...] = (1, 32)):
+    """Rows of (engine, drones, workers, lockstep, drone control-steps/s, physics steps/s of the
+    swarm): every lockstep width in one process, then each worker count at the widest; and for
+    each swarm size whether the parallel runs gave exactly the serial metrics (same width)."""
     import numpy as np
 
     rows, same = [], {}
+    wide = max(locksteps)
+
+    def row(engine, n, w, lock, r, scn):
+        rate = r["drone_steps"] / r["seconds"]
+        rows.append({"engine": engine, "drones": n, "workers": w, "lockstep": lock, "drone_steps_per_s": rate,
+                     "physics_steps_per_s": rate / n * scn.substeps, "episodes": episodes})
+
     for n in drones:
         scn = with_drones(sc, n)
-        serial = None
+        serial = {}
+        for lock in locksteps:
+            serial[lock] = bench_serial(scn, episodes, lock)
+            row("pybullet", n, 1, lock, serial[lock], scn)
         for w in workers:
-            r = bench_serial(scn, episodes) if w == 1 else bench_ray(scn, episodes, w)
             if w == 1:
-                serial = r
-            elif serial is not None:
-                same[(n, w)] = all(np.array_equal(a, b, equal_nan=a.dtype.kind == "f")  # NaN: did not land
-                                   for a, b in ((serial["metrics"][k], r["metrics"][k]) for k in r["metrics"]))
-            rate = r["drone_steps"] / r["seconds"]
-            rows.append({"engine": "pybullet", "drones": n, "workers": w, "drone_steps_per_s": rate,
-                         "physics_steps_per_s": rate / n * scn.substeps, "episodes": episodes})
-        f = bench_fast(scn, fast_worlds)
-        rate = f["drone_steps"] / f["seconds"]
-        rows.append({"engine": f"jax ({fast_worlds} worlds)", "drones": n, "workers": 1, "drone_steps_per_s": rate,
-                     "physics_steps_per_s": rate / n * scn.substeps, "episodes": fast_worlds})
+                continue
+            r = bench_ray(scn, episodes, w, wide)
+            same[(n, w)] = all(np.array_equal(a, b, equal_nan=a.dtype.kind == "f")  # NaN: did not land
+                               for a, b in ((serial[wide]["metrics"][k], r["metrics"][k]) for k in r["metrics"]))
+            row("pybullet", n, w, wide, r, scn)
+        row(f"jax ({fast_worlds} worlds)", n, 1, fast_worlds, bench_fast(scn, fast_worlds), scn)
     return rows, same

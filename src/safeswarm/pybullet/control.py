@@ -13,7 +13,6 @@ took 0.7 ms per step for four drones, most of the engine's time.
 from __future__ import annotations
 
 from functools import partial
-from typing import NamedTuple
 
 import crazyflow  # noqa: F401  (crazyflow must be imported before scipy: it sets scipy's array API flag)
 import jax
@@ -39,17 +38,12 @@ class ControlState:
     rotor_vel: Array  # (N, 4) rotor speeds (RPM)
 
 
-class Wrench(NamedTuple):
-    """What the rotors exert during a physics step, (N, ...) per drone."""
-
-    rotor_force: np.ndarray  # (N, 4) N along each rotor's axis (body z), at `SwarmControl.rotor_pos`
-    torque_world: np.ndarray  # (N, 3) rotor drag (yaw) and gyroscopic torque, world frame
-    drag_world: np.ndarray  # (N, 3) body drag force, world frame
-
-    @classmethod
-    def unpack(cls, packed) -> "Wrench":
-        x = np.asarray(packed, np.float64)  # one transfer from the device per step
-        return cls(x[:, :4], x[:, 4:7], x[:, 7:10])
+def wrench_rows(packed) -> list[list[float]]:
+    """What the rotors exert during a physics step, as `SwarmControl.step` packs it (one transfer
+    from the device), per drone as a plain list (what `engine.Scene.fly` hands to PyBullet):
+    [0:4] thrust (N) along each rotor's axis (body z) at `SwarmControl.rotor_pos`, [4:7] rotor
+    drag (yaw) and gyroscopic torque, world frame, [7:10] body drag force, world frame."""
+    return np.asarray(packed, np.float64).tolist()
 
 
 def _group_params(model: str, ctrl_mass: float) -> dict:
@@ -152,7 +146,7 @@ class SwarmControl:
     def step(self, cs: ControlState, pos, quat, vel, ang_vel_world, cmd_vel) -> tuple[ControlState, Array]:
         """One physics step of every drone: state (N, ...) in the world frame, quat xyzw body to
         world, cmd_vel (N, 3) the velocity command of this policy step. Returns the wrench packed
-        (N, 10) for one transfer: `Wrench.unpack`."""
+        (N, 10) for one transfer: `wrench_rows`."""
         pos, quat, vel = (jnp.asarray(x, jnp.float32) for x in (pos, quat, vel))
         rot = Rotation.from_quat(quat)
         ang_vel_body = rot.inv().apply(jnp.asarray(ang_vel_world, jnp.float32))

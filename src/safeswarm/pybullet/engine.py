@@ -95,13 +95,19 @@ class Scene:
     def _static(self, shape: int, pos) -> int:
         return self.p.createMultiBody(0, shape, basePosition=[float(v) for v in pos], physicsClientId=self.c)
 
-    def state(self):
-        """Drone positions, quaternions (xyzw), velocities and angular velocities (world frame)."""
+    def state(self, out: np.ndarray | None = None) -> np.ndarray:
+        """(N, 13) per drone: position, quaternion (xyzw), velocity and angular velocity (world
+        frame); written into `out` when given (a slice of the group's array)."""
         p, c = self.p, self.c
-        pose = [p.getBasePositionAndOrientation(b, physicsClientId=c) for b in self.drones]
-        twist = [p.getBaseVelocity(b, physicsClientId=c) for b in self.drones]
-        return (np.array([q[0] for q in pose]), np.array([q[1] for q in pose]),
-                np.array([t[0] for t in twist]), np.array([t[1] for t in twist]))
+        rows = []
+        for b in self.drones:
+            x, q = p.getBasePositionAndOrientation(b, physicsClientId=c)
+            v, w = p.getBaseVelocity(b, physicsClientId=c)
+            rows.append(x + q + v + w)
+        if out is None:
+            return np.array(rows)
+        out[:] = rows
+        return out
 
     def place(self, pad_pos: np.ndarray, crowd_pos: np.ndarray):
         """Move the kinematic bodies: pad tops (N, 3) and pedestrians (P, 2)."""
@@ -121,33 +127,39 @@ class Scene:
             p.resetBasePositionAndOrientation(self.drones[i], pos[i].tolist(), (0, 0, 0, 1), physicsClientId=c)
             p.resetBaseVelocity(self.drones[i], vel[i].tolist(), (0, 0, 0), physicsClientId=c)
 
-    def fly(self, flying: np.ndarray, rotor_pos: np.ndarray, wrench, pos: np.ndarray) -> Touched:
-        """Apply each flying drone's rotor thrusts at its rotors, its torque and drag (the drones
-        at `pos`, world frame); step the physics once; report what each flying drone touched
-        (PyBullet's contact points)."""
+    def fly(self, flying: list[int], rotor_pos: list, wrench: list, pos: list, into: Touched) -> None:
+        """Apply each flying drone's (indices `flying`) rotor thrusts at its rotors (`rotor_pos`
+        (N, 4, 3) as lists, body frame), its torque and drag (`wrench`: per drone the 10 numbers
+        of `control.wrench_rows`; the drones at `pos`, world frame); step the physics once; mark in
+        `into` what each flying drone touched (PyBullet's contact points). Plain lists: this runs
+        at every physics step of every episode."""
         p, c = self.p, self.c
-        force = np.asarray(wrench.rotor_force, np.float64)
-        torque = np.asarray(wrench.torque_world, np.float64)
-        drag = np.asarray(wrench.drag_world, np.float64)
-        for i in np.flatnonzero(flying):
-            b = self.drones[i]
+        for i in flying:
+            b, w, arms = self.drones[i], wrench[i], rotor_pos[i]
             for k in range(4):
-                p.applyExternalForce(b, -1, (0.0, 0.0, force[i, k]), rotor_pos[i, k].tolist(), p.LINK_FRAME,
-                                     physicsClientId=c)
+                p.applyExternalForce(b, -1, (0.0, 0.0, w[k]), arms[k], p.LINK_FRAME, physicsClientId=c)
             # World frame for the centre's force and the torque: PyBullet's LINK_FRAME torque on a
             # base is not reliably in the body frame across versions.
-            p.applyExternalForce(b, -1, drag[i].tolist(), pos[i].tolist(), p.WORLD_FRAME, physicsClientId=c)
-            p.applyExternalTorque(b, -1, torque[i].tolist(), p.WORLD_FRAME, physicsClientId=c)
+            p.applyExternalForce(b, -1, w[7:10], pos[i], p.WORLD_FRAME, physicsClientId=c)
+            p.applyExternalTorque(b, -1, w[4:7], p.WORLD_FRAME, physicsClientId=c)
         p.stepSimulation(physicsClientId=c)
-        return self.contacts(flying)
+        self.contacts(flying, into)
 
-    def contacts(self, flying: np.ndarray) -> Touched:
+    def contacts(self, flying, into: Touched | None = None) -> Touched:
+        """What each flying drone touches now (`flying`: indices or an (N,) mask), marked in
+        `into` (or a fresh Touched). One query for the whole scene: Bullet makes no contacts
+        between two static bodies, so every point found involves a drone."""
         p, c = self.p, self.c
-        t = Touched.none(self.n)
-        for i in np.flatnonzero(flying):
-            for pt in p.getContactPoints(bodyA=self.drones[i], physicsClientId=c):
-                other, distance = pt[2], pt[8]
-                if distance > 0.0:
+        t = Touched.none(self.n) if into is None else into
+        flying = set(np.flatnonzero(flying).tolist() if isinstance(flying, np.ndarray) else flying)
+        if not flying:
+            return t
+        for pt in p.getContactPoints(physicsClientId=c):
+            if pt[8] > 0.0:  # a point of the manifold not (yet) in contact
+                continue
+            for body, other in ((pt[1], pt[2]), (pt[2], pt[1])):
+                i = self.drone_index.get(body)
+                if i is None or i not in flying:
                     continue
                 if other in self.drone_index:
                     t.drone[i] = True

@@ -21,26 +21,28 @@ from safeswarm.env.landing_env import LandingEnv
 from safeswarm.env.metrics import EpisodeMetrics, episode_metrics
 from safeswarm.errors import SafeSwarmError
 from safeswarm.evaluation.runner import episode_keys
-from safeswarm.pybullet.control import SwarmControl, Wrench
+from safeswarm.pybullet.control import SwarmControl, wrench_rows
 from safeswarm.pybullet.engine import Scene, Touched, connect
 from safeswarm.safety.barriers import SafetyConfig
 from safeswarm.safety.filter import Filtered, Sensed, filter_velocity
-from safeswarm.world.world import FLYING, Contacts
+from safeswarm.world.world import FLYING, Contacts, select_worlds
 
 
 def engine_policy(name: str, env: LandingEnv):
-    """A policy for one world as numpy: act(step_key, obs (N, obs)) -> (velocity (N, 3), gain logits or None).
-    Learned policies run their arrays in numpy; the built-in APF is the JAX baseline's own code."""
+    """A policy as numpy: act(rngs, obs (E, N, obs)) -> (velocity (E, N, 3), gain logits or None),
+    `rngs` one numpy generator per episode. Learned policies run their arrays in numpy; the
+    built-in APF is the JAX baseline's own code."""
     sc = env.scenario
     if name == "apf":
         from safeswarm.policies.apf import apf_action
 
         fn = jax.jit(lambda obs: apf_action(obs, env.layout, sc.drones.radius, sc.max_speed))
-        return lambda rng, obs: (np.asarray(fn(obs)), None)
+        return lambda rngs, obs: (np.asarray(fn(obs)), None)
     if name == "hover":
-        return lambda rng, obs: (np.zeros(obs.shape[:-1] + (3,)), None)
+        return lambda rngs, obs: (np.zeros(obs.shape[:-1] + (3,)), None)
     if name == "random":
-        return lambda rng, obs: (rng.uniform(-sc.max_speed, sc.max_speed, obs.shape[:-1] + (3,)), None)
+        return lambda rngs, obs: (np.stack([r.uniform(-sc.max_speed, sc.max_speed, o.shape[:-1] + (3,))
+                                            for r, o in zip(rngs, obs)]), None)
     from pathlib import Path
 
     from safeswarm.policies.pretrained import PREFIX, policy_folder
@@ -49,55 +51,87 @@ def engine_policy(name: str, env: LandingEnv):
         from safeswarm.policies.learned import numpy_policy
 
         act = numpy_policy(policy_folder(name), env)
-        return lambda rng, obs: act(obs)
+        return lambda rngs, obs: act(obs)
     raise SafeSwarmError(f"--policy {name!r}: unknown policy; known: apf, random, hover, pretrained:NAME, or a run folder")
 
 
-class PybulletEpisodes:
-    """Flies episodes of `scenario` in PyBullet, one at a time, in one PyBullet client."""
+LOCKSTEP = 32
+"""Episodes a runner flies side by side by default. Each has its own PyBullet client; the JAX
+parts of a step (the onboard chain at every physics step, the world's bookkeeping) run once for
+all of them: alone, an episode spent most of its time in those calls, and a call for 32
+episodes' drones costs little more than for one's (`safeswarm bench pybullet --lockstep 1 8 32`)."""
+CHUNK = 32
+"""Episodes a runner schedules together (or its lockstep width, if wider): a place whose episode
+ends takes the chunk's next one, so narrower lockstep keeps its places busy. Chunks are also what
+Ray workers are handed, so more chunks than workers spread the work evenly."""
 
-    def __init__(self, scenario, policy: str, safety: SafetyConfig | None, gui: bool = False):
+
+class PybulletEpisodes:
+    """Flies episodes of `scenario` in PyBullet, `lockstep` at a time (one PyBullet client each).
+
+    Episodes are flown in aligned chunks — `start`, `start + chunk`, ... — each with the same
+    schedule of places, so an episode's metrics depend only on its index, its seed and the
+    lockstep width: any split of the chunks over processes (`parallel.RayPool`) gives exactly
+    one process's metrics.
+    """
+
+    def __init__(self, scenario, policy: str, safety: SafetyConfig | None, gui: bool = False,
+                 lockstep: int = LOCKSTEP):
+        if lockstep < 1:
+            raise SafeSwarmError(f"lockstep: must be >= 1 (got {lockstep})")
         self.sc = scenario
-        self.env = LandingEnv(scenario, 1, safety)
+        self.width = 1 if gui else lockstep  # the viewer shows one client
+        self.chunk = max(CHUNK, self.width)
+        self.env = LandingEnv(scenario, self.width, safety)
         self.world = self.env.world
         self.safety = safety
         self.policy_name = policy
         self.policy = engine_policy(policy, self.env)
-        self.control = SwarmControl(self.world.models, scenario.drones.dynamics, scenario.physics_hz)
-        self.client = connect(gui)
+        self.control = SwarmControl(list(self.world.models) * self.width, scenario.drones.dynamics,
+                                    scenario.physics_hz)
+        self.clients = [connect(gui)] + [connect(False) for _ in range(self.width - 1)]
 
-    # -- the JAX world's parts of a step (one world) -----------------------------------------
+    # -- the JAX world's parts of a step (every place at once) ---------------------------------
     @partial(jax.jit, static_argnums=0)
     def _perceive(self, s):
         w = self.world
         obs, solids, drones = self.env.perceive(s)
-        first = lambda x: x[0]  # noqa: E731
-        return (obs.local[0], jax.tree.map(first, solids), jax.tree.map(first, drones), w.drone_pos(s)[0],
-                w.ref_vel(s)[0], s.pad_pos[0], s.pad_vel[0], s.crowd.pos[0], s.crowd.vel[0], s.status[0])
+        return (obs.local, solids, drones, w.drone_pos(s), w.ref_vel(s), s.pad_pos, s.pad_vel, s.crowd.pos,
+                s.crowd.vel, s.status)
+
+    @partial(jax.jit, static_argnums=0)
+    def _start(self, s, keys, starting):
+        """Fresh episodes from `keys` in the places `starting` (E,); the others as they are."""
+        fresh, _ = self.env.reset_from(keys)
+        s = fresh if s is None else select_worlds(starting, fresh, s)
+        return s, self.world.masses(s), self._perceive(s)
 
     @partial(jax.jit, static_argnums=0)
     def _begin(self, s, u):
-        cmd, s = self.world.command(s, u[None].astype(jnp.float32))
-        return cmd[0], s
+        return self.world.command(s, u.astype(jnp.float32))
 
     @partial(jax.jit, static_argnums=0)
-    def _finish(self, before, s, pos, quat, vel, ang_vel_world, ref, touched, changed, correction, slack_event):
+    def _finish(self, before, s, active, pos, quat, vel, ang_vel_world, ref, touched, changed, correction,
+                slack_event):
+        """The step's bookkeeping, and every episode's metrics as they stand after it (an
+        episode's own are kept from the step it ends; episodes already over step on unused)."""
         w = self.world
-        f32 = lambda x: jnp.asarray(x, jnp.float32)[None]  # noqa: E731
+        f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         quat = f32(quat)
         ang_vel = Rotation.from_quat(quat).inv().apply(f32(ang_vel_world))  # crazyflow keeps body rates
         sims, refs = w.with_drones(s, f32(pos), f32(vel), quat, ang_vel, f32(ref))
-        s, g = w.settle(s, sims, refs, Contacts(*(jnp.asarray(t)[None] for t in touched)))
-        zero = jnp.zeros_like(correction)[None]
-        filtered = Filtered(u=zero, changed=jnp.asarray(changed)[None], correction=f32(correction),
-                            infeasible=zero > 0, slack=zero, slack_event=jnp.asarray(slack_event)[None])
+        s, g = w.settle(s, sims, refs, Contacts(*(jnp.asarray(t) for t in touched)))
+        zero = jnp.zeros_like(correction)
+        filtered = Filtered(u=zero, changed=jnp.asarray(changed), correction=f32(correction),
+                            infeasible=zero > 0, slack=zero, slack_event=jnp.asarray(slack_event))
         s, g, _, terminated, truncated, _, _ = self.env.account(before, s, g, filtered)
-        return s, (terminated | truncated)[0], w.drone_vel(s)[0], self._perceive(s)
+        metrics = episode_metrics(s, self.sc.policy_hz, self.sc.pads.radius)
+        return s, (terminated | truncated) & active, metrics, w.drone_vel(s), self._perceive(s)
 
     def _filter(self, u, alpha, solids, drones, pos, u_ref, pad):
-        n = u.shape[0]
+        shape = u.shape[:-1]
         if self.safety is None:
-            return u, np.zeros(n, bool), np.zeros(n), np.zeros(n, bool)
+            return u, np.zeros(shape, bool), np.zeros(shape), np.zeros(shape, bool)
         np_sensed = lambda x: Sensed(*(np.asarray(v) for v in x))  # noqa: E731
         if alpha is not None:
             from safeswarm.safety.barriers import alpha_from_logits
@@ -110,67 +144,123 @@ class PybulletEpisodes:
 
     # -- episodes ----------------------------------------------------------------------------
     def episode(self, index: int, seed: int, trace: list | None = None) -> EpisodeMetrics:
-        """Episode `index` of evaluation seed `seed`; its metrics (one world). With `trace`, each
-        step's (drone positions, status, pad positions, pedestrian positions) is appended."""
-        sc, w = self.sc, self.world
-        s, _ = self.env.reset_from(episode_keys(seed, index, 1))
-        rng = np.random.default_rng([seed, index])
-        perceived = jax.device_get(self._perceive(s))
-        _, _, _, pos, _, pad_pos, _, crowd_pos, _, status = perceived
-        masses = np.asarray(w.masses(s))[0]
-        scene = Scene(self.client, sc, w.models, jax.tree.map(lambda x: np.asarray(x)[0], s.layout),
-                      np.asarray(pad_pos), np.asarray(crowd_pos), np.asarray(pos), masses)
-        cs = self.control.initial(np.asarray(pos), masses)
-        rotor_pos = self.control.rotor_pos
+        """Episode `index` of evaluation seed `seed`, flown on its own."""
+        return self.episodes(index, 1, seed, None if trace is None else [trace])[0]
+
+    def episodes(self, start: int, count: int, seed: int, traces: list[list] | None = None) -> list[EpisodeMetrics]:
+        """Episodes start .. start+count−1 of evaluation seed `seed`, `lockstep` side by side,
+        each place taking the next episode when its own ends; their metrics. With `traces` (one
+        list per episode), each step's (drone positions, status, pad positions, pedestrian
+        positions) is appended while the episode lasts."""
+        sc, w, E, n = self.sc, self.world, self.width, self.world.n
+        keys = episode_keys(seed, start, count)
+        upcoming = iter(range(count))  # offsets of the episodes not yet started
+        place = np.full(E, -1)  # the offset of the episode each place flies; -1: none
+        final: dict[int, EpisodeMetrics] = {}
+        scenes: list[Scene | None] = [None] * E
+        rngs: list = [None] * E
+        state = np.zeros((E * n, 13))  # every drone's PyBullet state: the onboard chain's one input
+        rotor_pos = self.control.rotor_pos.reshape(E, n, 4, 3).tolist()
         sub_dt = 1.0 / sc.physics_hz
-        if trace is not None:
-            trace.append((np.asarray(pos), np.asarray(status), np.asarray(pad_pos), np.asarray(crowd_pos)))
-        for _ in range(sc.max_steps):
+        s = cs = None
+
+        def start_next(places):
+            """The next episodes in `places`: the JAX world reset there, a fresh PyBullet scene,
+            the onboard chain at rest at the start poses."""
+            nonlocal s, cs
+            for e in places:
+                place[e] = next(upcoming, -1)
+            starting = np.zeros(E, bool)
+            starting[[e for e in places if place[e] >= 0]] = True
+            if not starting.any():
+                return None
+            s, masses, perceived = self._start(s, keys[np.maximum(place, 0)], jnp.asarray(starting))
+            perceived, masses = jax.device_get((perceived, masses))
+            _, _, _, pos, _, pad_pos, _, crowd_pos, _, status = perceived
+            layouts = jax.tree.map(np.asarray, s.layout)
+            for e in np.flatnonzero(starting):
+                scenes[e] = Scene(self.clients[e], sc, w.models, jax.tree.map(lambda x: x[e], layouts), pad_pos[e],
+                                  crowd_pos[e], pos[e], masses[e])
+                scenes[e].state(state[e * n:(e + 1) * n])
+                rngs[e] = np.random.default_rng([seed, start + int(place[e])])
+                if traces is not None:
+                    traces[place[e]].append((pos[e], status[e], pad_pos[e], crowd_pos[e]))
+            fresh = self.control.initial(pos.reshape(E * n, 3), masses.reshape(E * n))
+            mask = jnp.asarray(np.repeat(starting, n))[:, None]
+            cs = fresh if cs is None else jax.tree.map(lambda a, b: jnp.where(mask, a, b), fresh, cs)
+            return perceived
+
+        perceived = start_next(range(E))
+        moving = bool(np.any(perceived[6])) or perceived[7].shape[1] > 0
+        for _ in range(count * sc.max_steps):  # each episode ends by its time limit
+            active = place >= 0
+            if not active.any():
+                break
             obs, solids, drones, pos, u_ref, pad_pos, pad_vel, crowd_pos, crowd_vel, status = perceived
-            u, alpha = self.policy(rng, np.asarray(obs))
+            u, alpha = self.policy(rngs, np.asarray(obs))
+            u = np.broadcast_to(np.asarray(u, np.float64), obs.shape[:-1] + (3,))
             u, changed, correction, slack_event = self._filter(u, alpha, solids, drones, pos, u_ref, pad_pos)
-            flying = np.asarray(status) == FLYING
+            flying = (np.asarray(status) == FLYING) & active[:, None]
             if sc.sensing.action_latency:
                 cmd, s1 = self._begin(s, np.asarray(u))
                 cmd = np.asarray(cmd)
             else:  # `World.command` without a queue, here instead of a call into JAX
-                cmd, s1 = np.where(flying[:, None], np.clip(u, -sc.max_speed, sc.max_speed), 0.0), s
-            touched = Touched.none(w.n)
-            moving = bool(np.any(pad_vel)) or len(crowd_pos) > 0
+                cmd, s1 = np.where(flying[..., None], np.clip(u, -sc.max_speed, sc.max_speed), 0.0), s
+            cmd = cmd.reshape(E * n, 3)
+            touched = [Touched.none(n) for _ in range(E)]
+            live = np.flatnonzero(active).tolist()
+            flying_idx = [np.flatnonzero(flying[e]).tolist() for e in range(E)]
             for k in range(sc.substeps):
-                if moving and k:  # pads and pedestrians along their motion within the step
-                    scene.place(pad_pos + k * sub_dt * pad_vel, crowd_pos + k * sub_dt * crowd_vel)
-                state = scene.state()
-                cs, wrench = self.control.step(cs, *state, cmd)
-                touched = touched | scene.fly(flying, rotor_pos, Wrench.unpack(wrench), state[0])
-            state = scene.state()
-            s, done, frozen_vel, perceived = self._finish(
-                s, s1, *state, cs.ref, tuple(touched), changed, correction, slack_event)
-            done, frozen_vel, perceived = jax.device_get((done, frozen_vel, perceived))
+                for e in live:
+                    if moving and k:  # pads and pedestrians along their motion within the step
+                        scenes[e].place(pad_pos[e] + k * sub_dt * pad_vel[e], crowd_pos[e] + k * sub_dt * crowd_vel[e])
+                    scenes[e].state(state[e * n:(e + 1) * n])
+                # Places without an episode keep their last state: their physics no longer steps.
+                cs, packed = self.control.step(cs, state[:, :3], state[:, 3:7], state[:, 7:10], state[:, 10:], cmd)
+                wrench = wrench_rows(packed)
+                where = state[:, :3].tolist()
+                for e in live:
+                    part = slice(e * n, (e + 1) * n)
+                    scenes[e].fly(flying_idx[e], rotor_pos[e], wrench[part], where[part], touched[e])
+            for e in live:
+                scenes[e].state(state[e * n:(e + 1) * n])
+            pos, quat, vel, ang = (state[:, a:b].reshape(E, n, b - a) for a, b in ((0, 3), (3, 7), (7, 10), (10, 13)))
+            touched_kinds = tuple(np.stack(k) for k in zip(*touched))
+            s, done, metrics, frozen_vel, perceived = self._finish(
+                s, s1, jnp.asarray(active), pos, quat, vel, ang, cs.ref.reshape(E, n, 6), touched_kinds, changed,
+                correction, slack_event)
+            done, metrics, frozen_vel, perceived = jax.device_get((done, metrics, frozen_vel, perceived))
             new_status = perceived[9]
-            scene.hold(new_status != FLYING, perceived[3], frozen_vel)
-            if moving:
-                scene.place(perceived[5], perceived[7])
-            if trace is not None:
-                trace.append((perceived[3], new_status, perceived[5], perceived[7]))
-            if bool(done):
-                break
-        return jax.tree.map(lambda x: np.asarray(x)[0], episode_metrics(s, sc.policy_hz, sc.pads.radius))
+            for e in live:
+                if traces is not None:
+                    traces[place[e]].append((perceived[3][e], new_status[e], perceived[5][e], perceived[7][e]))
+                if done[e]:
+                    final[int(place[e])] = jax.tree.map(lambda x: np.asarray(x[e]), metrics)
+                    continue
+                scenes[e].hold(new_status[e] != FLYING, perceived[3][e], frozen_vel[e])
+                if moving:
+                    scenes[e].place(perceived[5][e], perceived[7][e])
+            ended = np.flatnonzero(done).tolist()
+            if ended:
+                perceived = start_next(ended) or perceived
+        return [final[i] for i in range(count)]
 
     def run(self, start: int, count: int, seed: int, progress=None) -> dict[str, np.ndarray]:
         """Metrics of episodes start .. start+count−1, as `evaluation.runner.run_episodes` gives them."""
         rows = []
-        for i in range(start, start + count):
-            rows.append(self.episode(i, seed))
+        for g in range(start, start + count, self.chunk):
+            group = self.episodes(g, min(self.chunk, start + count - g), seed)
+            rows += group
             if progress is not None:
-                progress(1)
+                progress(len(group))
         return {f: np.stack([getattr(r, f) for r in rows]) for f in EpisodeMetrics.__dataclass_fields__}
 
     def close(self):
         import pybullet as p
 
-        if p.isConnected(self.client):
-            p.disconnect(self.client)
+        for c in self.clients:
+            if p.isConnected(c):
+                p.disconnect(c)
 
 
 def record_pybullet(runner: PybulletEpisodes, episodes: int, seed: int, meta: dict | None = None):
@@ -178,12 +268,14 @@ def record_pybullet(runner: PybulletEpisodes, episodes: int, seed: int, meta: di
     from safeswarm.evaluation.record import Recording, recording_meta
 
     sc = runner.sc
-    traces, metrics, layouts = [], [], []
-    for e in range(episodes):
-        trace: list = []
-        metrics.append(runner.episode(e, seed, trace))
-        traces.append(trace)
-        s, _ = runner.env.reset_from(episode_keys(seed, e, 1))
+    traces: list[list] = [[] for _ in range(episodes)]
+    metrics: list = []
+    layouts: list = []
+    for g in range(0, episodes, runner.chunk):
+        count = min(runner.chunk, episodes - g)
+        metrics += runner.episodes(g, count, seed, traces[g:g + count])
+    for e in range(episodes):  # each episode's layout, as the world drew it from the episode's key
+        s, _ = runner.env.reset_from(jnp.broadcast_to(episode_keys(seed, e, 1), (runner.width,)))
         layouts.append((np.asarray(s.layout.cyl)[0], np.asarray(s.layout.box)[0]))
     frames = max(len(t) for t in traces)
 

@@ -1,7 +1,7 @@
 """PyBullet episodes spread over Ray workers: a local cluster, or one that is already running.
 
 Each worker is a Ray actor holding its own PyBullet client and compiled JAX world (built once);
-the driver hands out small chunks of episode indices and puts the answers back in episode order,
+the driver hands out the runners' aligned chunks of episodes and puts the answers back in order,
 so N workers give exactly the metrics one process gives for the same seed. Workers receive the
 scenario and safety settings as plain dictionaries and the policy by name (a `pretrained:NAME`,
 a built-in, or a run folder every worker can read).
@@ -16,28 +16,31 @@ from tqdm import tqdm
 
 from safeswarm.env.metrics import EpisodeMetrics
 from safeswarm.errors import SafeSwarmError
+from safeswarm.pybullet.episodes import LOCKSTEP
 
-CHUNK = 1  # episodes per request: episodes last 3–30 s of flight, so one at a time spreads them evenly
+# Episodes go out in the runners' own aligned chunks (`PybulletEpisodes.chunk`), so every
+# episode is flown in the same company and place as in one process, hence bit for bit alike.
 
 
 def _concat(parts: list[dict]) -> dict[str, np.ndarray]:
     return {f: np.concatenate([p[f] for p in parts]) for f in EpisodeMetrics.__dataclass_fields__}
 
 
-def _build(scenario: dict, policy: str, safety: dict | None, gui: bool = False):
+def _build(scenario: dict, policy: str, safety: dict | None, lockstep: int):
     from safeswarm.pybullet.episodes import PybulletEpisodes
     from safeswarm.safety.barriers import SafetyConfig
     from safeswarm.scenario import Scenario, from_dict
 
     sc = from_dict(Scenario, scenario)
-    return PybulletEpisodes(sc, policy, None if safety is None else from_dict(SafetyConfig, safety, "safety"), gui=gui)
+    safety = None if safety is None else from_dict(SafetyConfig, safety, "safety")
+    return PybulletEpisodes(sc, policy, safety, lockstep=lockstep)
 
 
 def run_serial(scenario, policy: str, safety, episodes: int, seed: int, gui: bool = False,
-               progress: bool = True) -> dict[str, np.ndarray]:
+               progress: bool = True, lockstep: int = LOCKSTEP) -> dict[str, np.ndarray]:
     from safeswarm.pybullet.episodes import PybulletEpisodes
 
-    runner = PybulletEpisodes(scenario, policy, safety, gui=gui)
+    runner = PybulletEpisodes(scenario, policy, safety, gui=gui, lockstep=lockstep)
     try:
         with tqdm(total=episodes, unit="ep", disable=not progress, desc="pybullet episodes", leave=False) as bar:
             return runner.run(0, episodes, seed, progress=bar.update)
@@ -66,7 +69,8 @@ def start_ray(workers: int, address: str | None):
 class RayPool:
     """`workers` Ray actors, each with its own PyBullet client and compiled world, ready to fly."""
 
-    def __init__(self, scenario, policy: str, safety, workers: int, address: str | None = None):
+    def __init__(self, scenario, policy: str, safety, workers: int, address: str | None = None,
+                 lockstep: int = LOCKSTEP):
         from dataclasses import asdict
 
         from safeswarm.scenario import to_dict
@@ -75,21 +79,21 @@ class RayPool:
 
         @ray.remote(num_cpus=1)
         class Worker:
-            def __init__(self, scenario, policy, safety):
+            def __init__(self, scenario, policy, safety, lockstep):
                 from safeswarm.runtime import configure_jax
 
                 configure_jax()
-                self.runner = _build(scenario, policy, safety)
+                self.runner = _build(scenario, policy, safety, lockstep)
 
             def ready(self):
-                return True
+                return self.runner.chunk
 
             def run(self, start, count, seed):
                 return self.runner.run(start, count, seed)
 
         safe = None if safety is None else asdict(safety)
-        self.actors = [Worker.remote(to_dict(scenario), policy, safe) for _ in range(workers)]
-        self._get(ray.wait([a.ready.remote() for a in self.actors], num_returns=workers, timeout=None)[0])
+        self.actors = [Worker.remote(to_dict(scenario), policy, safe, lockstep) for _ in range(workers)]
+        self.chunk = self._get([a.ready.remote() for a in self.actors])[0]
 
     def _get(self, refs):
         try:
@@ -105,7 +109,7 @@ class RayPool:
             raise
 
     def run(self, episodes: int, seed: int, progress: bool = True) -> dict[str, np.ndarray]:
-        chunks = [(s, min(CHUNK, episodes - s)) for s in range(0, episodes, CHUNK)]
+        chunks = [(s, min(self.chunk, episodes - s)) for s in range(0, episodes, self.chunk)]
         todo, pending, results = list(chunks), {}, {}
         desc = f"pybullet episodes ({len(self.actors)} workers)"
         with tqdm(total=episodes, unit="ep", disable=not progress, desc=desc, leave=False) as bar:
@@ -130,8 +134,8 @@ class RayPool:
 
 
 def run_ray(scenario, policy: str, safety, episodes: int, seed: int, workers: int,
-            address: str | None = None, progress: bool = True) -> dict[str, np.ndarray]:
-    pool = RayPool(scenario, policy, safety, workers, address)
+            address: str | None = None, progress: bool = True, lockstep: int = LOCKSTEP) -> dict[str, np.ndarray]:
+    pool = RayPool(scenario, policy, safety, workers, address, lockstep=lockstep)
     try:
         return pool.run(episodes, seed, progress)
     finally:
@@ -139,15 +143,17 @@ def run_ray(scenario, policy: str, safety, episodes: int, seed: int, workers: in
 
 
 def run_pybullet(scenario, policy: str, safety, episodes: int, seed: int, workers: int = 1,
-                 address: str | None = None, gui: bool = False, progress: bool = True) -> dict[str, np.ndarray]:
-    """Metrics of `episodes` PyBullet episodes, as `evaluation.runner.run_episodes` gives them."""
+                 address: str | None = None, gui: bool = False, progress: bool = True,
+                 lockstep: int = LOCKSTEP) -> dict[str, np.ndarray]:
+    """Metrics of `episodes` PyBullet episodes, as `evaluation.runner.run_episodes` gives them,
+    flown `lockstep` at a time in each process."""
     if workers == 1 and address is None:
-        return run_serial(scenario, policy, safety, episodes, seed, gui=gui, progress=progress)
+        return run_serial(scenario, policy, safety, episodes, seed, gui=gui, progress=progress, lockstep=lockstep)
     if gui:
         raise SafeSwarmError("--gui: the viewer needs one local process; drop --workers/--ray-address")
     # The policy is checked here first: a bad one is one line, not a worker's traceback.
     _check_policy(scenario, policy)
-    return run_ray(scenario, policy, safety, episodes, seed, workers, address, progress=progress)
+    return run_ray(scenario, policy, safety, episodes, seed, workers, address, progress=progress, lockstep=lockstep)
 
 
 def _check_policy(scenario, policy: str) -> None:

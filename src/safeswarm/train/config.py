@@ -6,14 +6,17 @@ from dataclasses import asdict, dataclass, fields
 
 from safeswarm.errors import SafeSwarmError
 
-ALGOS = ("mappo", "ippo", "ppo", "td3")
+ALGOS = ("mappo", "ippo", "marlander", "ppo", "td3")
+MARLANDER_MAX_SPEED = 3.0
+"""m/s: MARLander's swarm flies at up to 3 m/s, with no safety layer between policy and drone."""
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     algo: str = "mappo"
     """mappo: centralised critic on the global state; ippo: each drone's critic on its own
-    observation; ppo, td3: rejax's single-agent learners on a one-drone scenario (`train.baselines`)."""
+    observation; marlander: MAPPO as MARLander flies it (no safety layer, up to 3 m/s:
+    `train_variant`); ppo, td3: rejax's single-agent learners on a one-drone scenario (`train.baselines`)."""
     worlds: int = 1024
     """Environments stepped at once."""
     rollout: int = 16
@@ -80,3 +83,17 @@ class TrainConfig:
         if "hidden" in d:
             d["hidden"] = tuple(d["hidden"])
         return cls(**d).validate()
+
+
+def train_variant(sc, algo: str, safety: str | None):
+    """The scenario and safety layer ("cbf" | "none") a run of `algo` trains on: `safety` None
+    is the algorithm's default. MARLander-style MARL has no safety layer and its own speed limit;
+    asking it for the barrier is refused rather than silently ignored."""
+    from dataclasses import replace
+
+    if algo != "marlander":
+        return sc, safety or "cbf"
+    if safety == "cbf":
+        raise SafeSwarmError("--algo marlander: MARLander-style MARL has no safety layer; "
+                             "use --safety none (or leave --safety out)")
+    return replace(sc, max_speed=MARLANDER_MAX_SPEED).validate(), "none"

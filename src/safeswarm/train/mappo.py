@@ -65,7 +65,7 @@ class MAPPO:
         self.n = env.n_agents
         self.actor = Actor(cfg.hidden, extra=N_GAINS if cfg.barriernet else 0, init_log_std=cfg.init_log_std)
         self.critic = Critic(cfg.hidden)
-        self.critic_size = (env.state_size + self.n) if cfg.algo == "mappo" else env.obs_size
+        self.critic_size = env.obs_size if cfg.algo == "ippo" else (env.state_size + self.n)
         # Actor and critic clip their gradients each on its own: under one global norm, the
         # critic's large early errors (landing bonus, crash penalty) shrank the actor's steps too.
         own = lambda: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr, eps=1e-5))

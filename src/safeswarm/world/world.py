@@ -378,7 +378,9 @@ class World:
 
         offset = jnp.concatenate([pos[..., :2] - own_pad[..., :2], jnp.zeros_like(pos[..., :1])], -1)
         hold = jnp.where(crashes[..., None], pos, jnp.where(lands[..., None], offset, s.hold))
-        step = s.step + 1
+        # A world's clock stops with its episode (no drone flew this step): `steps` then counts
+        # the episode's own steps, not those of the batch it finished in.
+        step = s.step + jnp.any(flying, -1)
         touchdown_step = jnp.where(lands, step[:, None], s.touchdown_step)
         touchdown_error = jnp.where(lands, horizontal, s.touchdown_error)
 
