@@ -93,6 +93,18 @@ def test_random_policy_fails_where_apf_succeeds():
     assert apf["success_rate"] >= 0.9 and rnd["success_rate"] <= 0.1
 
 
+def test_an_episode_counts_its_own_steps_not_its_batchs():
+    # In a batch, worlds whose episode ended wait for the rest; their clock must stop with the
+    # episode. A one-drone episode that lands ends at its touchdown step.
+    sc = load("single")
+    env = LandingEnv(sc, 16)
+    m = run_episodes(env, resolve("apf", env), 16, seed=0, progress=False)
+    landed = m["landed"][:, 0]
+    assert landed.sum() >= 12 and len(set(m["steps"][landed].tolist())) > 1
+    np.testing.assert_array_equal(m["steps"][landed], np.round(m["time"][landed, 0] * sc.policy_hz).astype(int))
+    assert (m["steps"] <= sc.max_steps).all()
+
+
 def test_wilson_interval_known_values():
     low, high = wilson(8, 10)
     assert low == pytest.approx(0.4902, abs=1e-4) and high == pytest.approx(0.9433, abs=1e-4)
