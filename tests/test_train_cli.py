@@ -57,3 +57,24 @@ def test_a_corrupt_checkpoint_is_one_line_and_exit_2(tmp_path):
     assert p.returncode == 2
     lines = [l for l in err.decode().splitlines() if l.startswith("safeswarm:")]
     assert len(lines) == 1 and "corrupt" in lines[0], err.decode()[-500:]
+
+
+def test_marlander_trains_without_the_safety_layer_at_its_own_speed(tmp_path):
+    from safeswarm.scenario import load
+    from safeswarm.train.config import MARLANDER_MAX_SPEED, train_variant
+
+    sc, safety = train_variant(load("static"), "marlander", None)
+    assert safety == "none" and sc.max_speed == MARLANDER_MAX_SPEED == 3.0
+    assert train_variant(load("static"), "mappo", None) == (load("static"), "cbf")
+    # Asked for the barrier, it refuses in one line rather than training something else.
+    p = _cli("train", "--algo", "marlander", "--safety", "cbf", "--out", str(tmp_path / "m"))
+    _, err = p.communicate(timeout=300)
+    lines = [l for l in err.decode().splitlines() if l.strip()]
+    assert p.returncode == 2 and len(lines) == 1 and "no safety layer" in lines[0], lines
+    assert not (tmp_path / "m").exists()
+    # A short run: its policy and config say how it flies.
+    out = tmp_path / "run"
+    assert _cli("train", "--algo", "marlander", *train_args(2)[1:], "--out", str(out)).wait(timeout=600) == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["safety"] is None and config["scenario"]["max_speed"] == 3.0
+    assert json.loads((out / "policy.json").read_text())["max_speed"] == 3.0
