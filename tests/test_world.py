@@ -60,14 +60,17 @@ def test_touchdown_on_own_pad_is_detected():
 
 
 def test_landed_drone_rides_a_moving_pad():
-    pads = Pads(positions=((0.0, 0.0),), motion=("linear",), speed=(0.2, 0.2), amplitude=(0.5, 0.5))
-    sc = fixed(starts=[(0.0, 0.0, 0.4)], pads_spec=pads, pads=None)
+    # Drone 0 lands on its moving pad; drone 1 keeps hovering, so the episode (and its clock,
+    # which stops when no drone flies) goes on.
+    pads = Pads(positions=((0.0, 0.0), (2.0, -2.0)), motion=("linear",), speed=(0.2, 0.2), amplitude=(0.5, 0.5))
+    sc = fixed(n=2, starts=[(0.0, 0.0, 0.4), (2.0, 2.0, 1.5)], pads_spec=pads, pads=None)
     world = World(sc, 1)
     s = world.reset(jax.random.key(0))
+    hover = jnp.zeros((1, 1, 3))
     for _ in range(200):
-        follow = jnp.concatenate([s.pad_vel[..., :2] + 1.5 * (s.pad_pos[..., :2] - world.drone_pos(s)[..., :2]),
+        follow = jnp.concatenate([s.pad_vel[..., :1, :2] + 1.5 * (s.pad_pos[..., :1, :2] - world.drone_pos(s)[..., :1, :2]),
                                   jnp.full((1, 1, 1), -0.25)], -1)
-        s, _ = world.step(s, follow)
+        s, _ = world.step(s, jnp.concatenate([follow, hover], 1))
         if int(s.status[0, 0]) != 0:
             break
     assert int(s.status[0, 0]) == LANDED
@@ -75,7 +78,8 @@ def test_landed_drone_rides_a_moving_pad():
     pad_vel = []
     half_period_s = np.pi * 0.5 / 0.2  # amplitude / top speed: the pad turns once in any such span
     for _ in range(int(sc.policy_hz * (half_period_s + 0.5))):
-        s, _ = world.step(s, jnp.zeros((1, 1, 3)))
+        s, _ = world.step(s, jnp.zeros((1, 2, 3)))
+        assert int(s.status[0, 1]) == 0  # still flying: the clock runs
         np.testing.assert_allclose(np.asarray(world.drone_pos(s) - s.pad_pos)[0, 0, :2], offset, atol=1e-5)
         np.testing.assert_allclose(np.asarray(world.drone_vel(s))[0, 0], np.asarray(s.pad_vel)[0, 0], atol=1e-5)
         pad_vel.append(np.asarray(s.pad_vel)[0, 0, :2])
