@@ -105,6 +105,19 @@ def test_an_episode_counts_its_own_steps_not_its_batchs():
     assert (m["steps"] <= sc.max_steps).all()
 
 
+def test_two_devices_fly_the_same_episodes():
+    # Each device flies its own share of the keys; an episode depends only on its key, so the
+    # outcomes are one device's (figures to float rounding: the programs' shapes differ).
+    sc = load("single")
+    one = LandingEnv(sc, 16)
+    two = LandingEnv(sc, 8)
+    a = run_episodes(one, resolve("apf", one), 24, seed=2, progress=False)
+    b = run_episodes(two, resolve("apf", two), 24, seed=2, progress=False, devices=2)
+    for k in ("success", "landed", "collisions", "steps"):
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    np.testing.assert_allclose(a["error"], b["error"], atol=1e-4)
+
+
 def test_wilson_interval_known_values():
     low, high = wilson(8, 10)
     assert low == pytest.approx(0.4902, abs=1e-4) and high == pytest.approx(0.9433, abs=1e-4)

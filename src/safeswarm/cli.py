@@ -55,6 +55,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     check_feasible(sc)
     if args.backend == "pybullet":
         from safeswarm.pybullet.episodes import LOCKSTEP
+
+        if args.devices != 1:
+            raise SafeSwarmError("--devices: only with --backend jax (PyBullet spreads over --workers)")
         from safeswarm.pybullet.parallel import run_pybullet
 
         metrics = run_pybullet(sc, args.policy, _safety(args.safety), args.episodes, args.seed, workers=args.workers,
@@ -64,9 +67,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if args.workers != 1 or args.ray_address or args.gui or args.lockstep:
             raise SafeSwarmError("--workers/--ray-address/--gui/--lockstep: only with --backend pybullet (the jax "
                                  "backend batches episodes instead: --batch)")
-        env = LandingEnv(sc, min(args.batch, args.episodes), _safety(args.safety))
+        env = LandingEnv(sc, -(-min(args.batch, args.episodes) // args.devices), _safety(args.safety))
         policy = resolve(args.policy, env)
-        metrics = run_episodes(env, policy, args.episodes, args.seed, progress=not args.quiet)
+        metrics = run_episodes(env, policy, args.episodes, args.seed, progress=not args.quiet, devices=args.devices)
     summary = summarize(metrics, args.seed)
     print(f"policy {args.policy} on scenario {sc.name} (safety {args.safety}, backend {args.backend}, "
           f"seed {args.seed})")
@@ -137,10 +140,11 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         trained = {f"pretrained:{name}": str(folder) for name, folder in folders.items()}
     episodes = args.episodes or (200 if args.quick else 1000)
     print(f"reproduce: {episodes} episodes per method and scenario, seed {args.seed}")
-    rows = suite.evaluate_suite(episodes, args.seed, args.batch, progress=not args.quiet, trained=trained)
+    rows = suite.evaluate_suite(episodes, args.seed, args.batch, progress=not args.quiet, trained=trained,
+                                devices=args.devices)
     pb_episodes = args.pybullet_episodes if args.pybullet_episodes is not None else (10 if args.quick else 200)
     engines = (suite.evaluate_engines(pb_episodes, args.seed, min(args.batch, episodes), args.workers,
-                                      progress=not args.quiet, trained=trained)
+                                      progress=not args.quiet, trained=trained, devices=args.devices)
                if pb_episodes > 0 else None)
     images = suite.figures(out, rows, args.seed, animate=not args.no_animation, progress=not args.quiet)
     md, page = suite.write_report(out, rows, images, suite.command_line(), episodes, args.seed,
@@ -369,6 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=_positive_int, default=1000, help="episodes (default: 1000)")
     ev.add_argument("--seed", type=int, default=0, help="evaluation seed (default: 0)")
     ev.add_argument("--batch", type=_positive_int, default=1000, help="episodes run at once (default: 1000)")
+    ev.add_argument("--devices", type=_positive_int, default=1,
+                    help="jax: XLA host devices sharing each batch (2 uses both cores of a 2-core CPU; default: 1)")
     ev.add_argument("--safety", choices=["cbf", "none"], default="cbf",
                     help="the CBF safety filter between policy and drones, or none (default: cbf)")
     ev.add_argument("--backend", choices=["jax", "pybullet"], default="jax",
@@ -402,6 +408,9 @@ def build_parser() -> argparse.ArgumentParser:
                      "many updates (a smoke run of the pipeline; its policies are undertrained)")
     rp2.add_argument("--seed", type=int, default=0, help="evaluation seed (default: 0)")
     rp2.add_argument("--batch", type=_positive_int, default=1000, help="episodes run at once (default: 1000)")
+    rp2.add_argument("--devices", type=_positive_int, default=2,
+                     help="XLA host devices sharing each batch of the fast simulator (default: 2, both cores of "
+                          "a 2-core CPU)")
     rp2.add_argument("--pybullet-episodes", type=int, help="episodes of SafeSwarm in PyBullet per scenario, beside "
                      "the fast simulator's on the same episodes (default: 200, 10 with --quick; 0: none)")
     rp2.add_argument("--workers", type=_positive_int, default=1, help="Ray workers for the PyBullet episodes "

@@ -51,18 +51,42 @@ def _run_batch_with(env: LandingEnv, policy, params, keys: jax.Array) -> Episode
     return _rollout(env, lambda key, obs: policy(params, key, obs), keys)
 
 
+@partial(jax.jit, static_argnums=(0, 1, 2))
+def _run_batch_sharded(env: LandingEnv, policy: Policy, devices: int, keys: jax.Array) -> EpisodeMetrics:
+    """Each of `devices` XLA devices runs its own `env.n_worlds` of the keys to their end."""
+    from jax.sharding import Mesh
+    from jax.sharding import PartitionSpec as P
+
+    mesh = Mesh(jax.devices()[:devices], ("d",))
+    return jax.shard_map(lambda k: _rollout(env, policy, k), mesh=mesh, in_specs=P("d"), out_specs=P("d"),
+                         check_vma=False)(keys)
+
+
 def run_episodes(env: LandingEnv, policy: Policy, episodes: int, seed: int,
-                 progress: bool = True, params=None) -> dict[str, np.ndarray]:
+                 progress: bool = True, params=None, devices: int = 1) -> dict[str, np.ndarray]:
     """Metrics of `episodes` episodes as numpy arrays with a leading episode axis. With
     `params`, the policy is `policy(params, key, obs)` and `params` a traced argument: a
-    learner's changing parameters do not recompile the episodes."""
-    run = _run_batch if params is None else lambda e, p, k: _run_batch_with(e, p, params, k)  # noqa: E731
+    learner's changing parameters do not recompile the episodes. With `devices` > 1, `env`
+    holds one device's worlds and every device flies its own share (both cores of a CPU, as
+    host devices: `runtime.configure_jax`); an episode still depends only on its key."""
+    if devices > 1 and params is not None:
+        raise ValueError("run_episodes: params and devices > 1 together are not supported")
+    if devices > len(jax.devices()):
+        from safeswarm.errors import SafeSwarmError
+
+        raise SafeSwarmError(f"devices: {devices} asked, JAX has {len(jax.devices())} "
+                             "(the CLI's --devices sets them up before JAX starts)")
+    if devices > 1:
+        run = lambda e, p, k: _run_batch_sharded(e, p, devices, k)  # noqa: E731
+    else:
+        run = _run_batch if params is None else lambda e, p, k: _run_batch_with(e, p, params, k)  # noqa: E731
+    batch = env.n_worlds * devices
     chunks = []
     with tqdm(total=episodes, unit="ep", disable=not progress, desc="episodes", leave=False) as bar:
-        for start in range(0, episodes, env.n_worlds):
-            keys = episode_keys(seed, start, env.n_worlds)
+        for start in range(0, episodes, batch):
+            keys = episode_keys(seed, start, batch)
             m = jax.device_get(run(env, policy, keys))
-            take = min(env.n_worlds, episodes - start)
+            take = min(batch, episodes - start)
             chunks.append(jax.tree.map(lambda x: np.asarray(x)[:take], m))
             bar.update(take)
     return {f: np.concatenate([getattr(c, f) for c in chunks]) for f in EpisodeMetrics.__dataclass_fields__}

@@ -77,9 +77,9 @@ def shipped_names(methods=METHODS, scenarios=SCENARIOS) -> list[str]:
 
 
 def evaluate_suite(episodes: int, seed: int, batch: int, progress: bool = True, methods=METHODS,
-                   scenarios=SCENARIOS, trained: dict[str, str] | None = None) -> list[Row]:
+                   scenarios=SCENARIOS, trained: dict[str, str] | None = None, devices: int = 1) -> list[Row]:
     """Every method on every scenario it is for. `trained`: `pretrained:NAME` -> a run folder
-    to fly instead (`reproduce --train`)."""
+    to fly instead (`reproduce --train`). `devices`: XLA devices sharing each batch."""
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.evaluation.runner import run_episodes
     from safeswarm.evaluation.summary import summarize
@@ -101,20 +101,26 @@ def evaluate_suite(episodes: int, seed: int, batch: int, progress: bool = True, 
                 rows.append(Row(m, name, note=f"not shipped ({policy})"))
                 continue
             sc = base if m.max_speed is None else replace(base, max_speed=m.max_speed).validate()
-            env = LandingEnv(sc, min(batch, episodes), SafetyConfig() if m.safety == "cbf" else None)
+            env = LandingEnv(sc, _per_device(min(batch, episodes), devices), SafetyConfig() if m.safety == "cbf" else None)
             if progress:
                 print(f"  {name:<7} {m.label} ...", flush=True)
-            summary = summarize(run_episodes(env, resolve(policy, env), episodes, seed, progress=progress), seed)
+            summary = summarize(run_episodes(env, resolve(policy, env), episodes, seed, progress=progress,
+                                             devices=devices), seed)
             rows.append(Row(m, name, summary, note=policy))
     _mark_significance(rows)
     return rows
+
+
+def _per_device(worlds: int, devices: int) -> int:
+    return -(-worlds // devices)
 
 
 ENGINE_SCENARIOS = ("static", "moving")
 
 
 def evaluate_engines(episodes: int, seed: int, batch: int, workers: int = 1, progress: bool = True,
-                     scenarios=ENGINE_SCENARIOS, trained: dict[str, str] | None = None) -> list[dict]:
+                     scenarios=ENGINE_SCENARIOS, trained: dict[str, str] | None = None,
+                     devices: int = 1) -> list[dict]:
     """SafeSwarm's shipped policy on the same first `episodes` held-out episodes in the fast
     simulator and in PyBullet: one entry per scenario and engine. `batch`: the fast simulator's
     worlds (pass the suite's, and its compiled program is reused; extra worlds are dropped)."""
@@ -137,10 +143,11 @@ def evaluate_engines(episodes: int, seed: int, batch: int, workers: int = 1, pro
                         "note": f"not shipped ({policy})"})
             continue
         sc = load(name)
-        env = LandingEnv(sc, batch, SafetyConfig())
+        env = LandingEnv(sc, _per_device(batch, devices), SafetyConfig())
         if progress:
             print(f"  {name:<7} SafeSwarm, fast simulator and PyBullet ({episodes} episodes) ...", flush=True)
-        fast = summarize(run_episodes(env, resolve(policy, env), episodes, seed, progress=progress), seed)
+        fast = summarize(run_episodes(env, resolve(policy, env), episodes, seed, progress=progress,
+                                      devices=devices), seed)
         bullet = summarize(run_pybullet(sc, policy, SafetyConfig(), episodes, seed, workers=workers,
                                         progress=progress), seed)
         out.append({"scenario": name, "engine": "fast simulator (JAX, crazyflow)", "policy": policy, "summary": fast})
