@@ -178,6 +178,26 @@ def test_episodes_flown_side_by_side_are_the_episodes_flown_alone():
     np.testing.assert_allclose(a["time"], b["time"], atol=1.01 / sc.policy_hz)
 
 
+def test_a_pybullet_recording_holds_the_episodes_flown():
+    from safeswarm.pybullet.episodes import record_pybullet
+    from safeswarm.safety.barriers import SafetyConfig
+    from safeswarm.scenario import load
+
+    sc = load("single")
+    runner = PybulletEpisodes(sc, "pretrained:single", SafetyConfig(), lockstep=2)  # 3 episodes, 2 places
+    try:
+        rec = record_pybullet(runner, 3, 4)
+        m = runner.run(0, 3, 4)
+    finally:
+        runner.close()
+    assert m["landed"].all()
+    np.testing.assert_array_equal(rec.steps, m["steps"])
+    np.testing.assert_array_equal(rec.touchdown_error, m["error"])
+    for e in range(3):  # each episode's last frame: its drone down on its own pad
+        last, pad = rec.drone_pos[e, rec.steps[e], 0], rec.pad_pos[e, rec.steps[e], 0]
+        assert np.hypot(*(last - pad)[:2]) < sc.pads.radius and rec.status[e, rec.steps[e], 0] != FLYING
+
+
 def test_ray_workers_give_the_serial_metrics():
     from safeswarm.pybullet.parallel import run_pybullet
     from safeswarm.safety.barriers import SafetyConfig
