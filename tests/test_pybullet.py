@@ -198,6 +198,18 @@ def test_a_pybullet_recording_holds_the_episodes_flown():
         assert np.hypot(*(last - pad)[:2]) < sc.pads.radius and rec.status[e, rec.steps[e], 0] != FLYING
 
 
+def test_the_random_policy_flies_beside_idle_places():
+    from safeswarm.scenario import load
+
+    sc = load("single")
+    runner = PybulletEpisodes(replace(sc, time_limit=1.0), "random", None, lockstep=4)  # 2 episodes, 4 places
+    try:
+        m = runner.run(0, 2, 0)
+    finally:
+        runner.close()
+    assert m["steps"].shape == (2,) and (m["steps"] >= 1).all()
+
+
 def test_ray_workers_give_the_serial_metrics():
     from safeswarm.pybullet.parallel import run_pybullet
     from safeswarm.safety.barriers import SafetyConfig

@@ -41,7 +41,9 @@ def engine_policy(name: str, env: LandingEnv):
     if name == "hover":
         return lambda rngs, obs: (np.zeros(obs.shape[:-1] + (3,)), None)
     if name == "random":
-        return lambda rngs, obs: (np.stack([r.uniform(-sc.max_speed, sc.max_speed, o.shape[:-1] + (3,))
+        # A place without an episode (rng None) flies nothing and draws nothing.
+        return lambda rngs, obs: (np.stack([np.zeros(o.shape[:-1] + (3,)) if r is None else
+                                            r.uniform(-sc.max_speed, sc.max_speed, o.shape[:-1] + (3,))
                                             for r, o in zip(rngs, obs)]), None)
     from pathlib import Path
 
@@ -191,12 +193,13 @@ class PybulletEpisodes:
             return perceived
 
         perceived = start_next(range(E))
-        moving = bool(np.any(perceived[6])) or perceived[7].shape[1] > 0
         for _ in range(count * sc.max_steps):  # each episode ends by its time limit
             active = place >= 0
             if not active.any():
                 break
             obs, solids, drones, pos, u_ref, pad_pos, pad_vel, crowd_pos, crowd_vel, status = perceived
+            # Pads may move in one episode and stand in the next: decided at every step.
+            moving = bool(np.any(pad_vel)) or crowd_pos.shape[1] > 0
             u, alpha = self.policy(rngs, np.asarray(obs))
             u = np.broadcast_to(np.asarray(u, np.float64), obs.shape[:-1] + (3,))
             u, changed, correction, slack_event = self._filter(u, alpha, solids, drones, pos, u_ref, pad_pos)
@@ -274,9 +277,9 @@ def record_pybullet(runner: PybulletEpisodes, episodes: int, seed: int, meta: di
     for g in range(0, episodes, runner.chunk):
         count = min(runner.chunk, episodes - g)
         metrics += runner.episodes(g, count, seed, traces[g:g + count])
-    for e in range(episodes):  # each episode's layout, as the world drew it from the episode's key
-        s, _ = runner.env.reset_from(jnp.broadcast_to(episode_keys(seed, e, 1), (runner.width,)))
-        layouts.append((np.asarray(s.layout.cyl)[0], np.asarray(s.layout.box)[0]))
+    for g in range(0, episodes, runner.width):  # the layouts, as the world draws them from the episodes' keys
+        s, _ = runner.env.reset_from(episode_keys(seed, g, runner.width))
+        layouts += list(zip(np.asarray(s.layout.cyl), np.asarray(s.layout.box)))[:episodes - g]
     frames = max(len(t) for t in traces)
 
     def stack(i):  # episodes shorter than the longest repeat their last frame
