@@ -79,10 +79,11 @@ def _one(model, start, pad):
 
 @pytest.mark.parametrize("model", ["cf2x_L250", "cf21B_500"])
 def test_hover_and_velocity_step_agree_between_engines(model):
-    # Tolerances: measured differences were < 0.03 mm hovering and < 5 mm over a 0.5 m/s step
+    # Tolerances: measured differences are < 0.005 mm hovering and < 3 mm over a 0.5 m/s step
     # (the engines integrate the same forces differently: Euler in crazyflow, Bullet's
-    # semi-implicit step); 1 mm and 2 cm leave room for either's details, and a wrong force,
-    # frame or mass shows as decimetres.
+    # semi-implicit step); 1 mm and 1 cm leave room for either's details, and a wrong force,
+    # frame or mass shows as decimetres. (A wrong inertia barely shows here: the one-step test
+    # below checks the rotation.)
     sc = _one(model, (0.0, 0.0, 1.0), (2.0, 2.0))
     fast, bullet, _, _ = _fly_both(sc, lambda t: np.zeros((1, 3)), 50)
     assert np.abs(fast[:, 2] - 1.0).max() < 1e-3 and np.abs(bullet[:, 2] - 1.0).max() < 1e-3
@@ -91,9 +92,64 @@ def test_hover_and_velocity_step_agree_between_engines(model):
     step = lambda t: np.array([[0.5, 0.0, 0.0]]) if t >= 5 else np.zeros((1, 3))  # noqa: E731
     fast, bullet, _, _ = _fly_both(sc, step, 75)
     assert len(fast) == len(bullet) == 76
-    assert np.abs(fast - bullet).max() < 0.02
+    assert np.abs(fast - bullet).max() < 0.01
     v_fast, v_bullet = (fast[-1, 0] - fast[-11, 0]) / 0.4, (bullet[-1, 0] - bullet[-11, 0]) / 0.4
     assert v_fast == pytest.approx(0.5, abs=0.02) and v_bullet == pytest.approx(0.5, abs=0.02)
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_one_physics_step_accelerates_the_drone_as_crazyflows_model(model):
+    # PyBullet's rigid body under our per-rotor forces, against crazyflow's own first-principles
+    # dynamics from the same state and rotor speeds, with an episode's mass jitter, tilted and
+    # turning. Position-level tests miss the rotational side (a 2.75x inertia, from Bullet
+    # recomputing it when the mass was set, moved the velocity step by millimetres only); here
+    # both accelerations agree to float32 rounding.
+    import pybullet as p
+    from crazyflow.dynamics.core import load_fn_params
+    from crazyflow.dynamics.first_principles.dynamics import dynamics
+    from scipy.spatial.transform import Rotation
+
+    from safeswarm.pybullet.control import SwarmControl, wrench_rows
+    from safeswarm.pybullet.engine import Scene, Touched, connect
+
+    class L:
+        cyl = np.zeros((0, 4))
+        box = np.zeros((0, 5))
+
+    sc = _one(model, (0.0, 0.0, 1.0), (2.0, 2.0))
+    params = load_fn_params(dynamics, model)
+    mass = 1.04 * float(params["mass"])
+    pos, vel = np.array([0.0, 0.0, 1.0]), np.array([0.3, -0.2, 0.1])
+    quat = Rotation.from_euler("xyz", [12.0, -8.0, 30.0], degrees=True).as_quat()
+    ang_body = np.array([1.5, -1.0, 0.4])
+    ang_world = Rotation.from_quat(quat).apply(ang_body)
+    control = SwarmControl([model], "first_principles", sc.physics_hz)
+    cs = control.initial(pos[None], np.array([mass]))
+    cs = cs.replace(rotor_vel=cs.rotor_vel * jnp.array([1.08, 0.95, 1.02, 0.9]))  # a torque about every axis
+    new, packed = control.step(cs, pos[None], quat[None], vel[None], ang_world[None], np.array([[0.5, -0.3, 0.2]]))
+    c = connect()
+    try:
+        scene = Scene(c, sc, [model], L, np.array([[2.0, 2.0, sc.pads.height]]), np.zeros((0, 2)), pos[None],
+                      np.array([mass]))
+        body = scene.drones[0]
+        assert p.getDynamicsInfo(body, -1, physicsClientId=c)[2] == pytest.approx(np.diag(params["J"]), rel=1e-9)
+        p.resetBasePositionAndOrientation(body, pos.tolist(), quat.tolist(), physicsClientId=c)
+        p.resetBaseVelocity(body, vel.tolist(), ang_world.tolist(), physicsClientId=c)
+        scene.fly([0], control.rotor_pos.tolist(), wrench_rows(packed), [pos.tolist()], Touched.none(1))
+        after = scene.state()[0]
+    finally:
+        p.disconnect(c)
+    dt = 1.0 / sc.physics_hz
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    rotor_vel = f32(np.asarray(cs.rotor_vel)[0])
+    rotor_cmd = f32(np.asarray(new.rotor_cmd)[0])  # the rotors' lag gives the yaw reaction torque
+    _, _, acc, ang_acc, _ = dynamics(f32(pos), f32(quat), f32(vel), f32(ang_body), rotor_cmd, rotor_vel,
+                                     **{**params, "mass": mass})
+    bullet_acc = (after[7:10] - vel) / dt
+    bullet_ang_acc = (Rotation.from_quat(after[3:7]).inv().apply(after[10:13]) - ang_body) / dt
+    np.testing.assert_allclose(bullet_acc, np.asarray(acc), rtol=2e-3, atol=2e-3)
+    np.testing.assert_allclose(bullet_ang_acc, np.asarray(ang_acc), rtol=2e-3, atol=0.05)
+    assert np.abs(np.asarray(ang_acc)).max() > 20.0  # a real torque, not a hovering drone
 
 
 def test_descent_onto_a_pad_agrees_between_engines():
@@ -155,26 +211,33 @@ def test_crash_into_an_obstacle_ends_the_flight_in_pybullet():
 def test_episodes_flown_side_by_side_are_the_episodes_flown_alone():
     # In lockstep, one jitted call serves every episode's onboard chain and bookkeeping; each
     # episode keeps its own PyBullet client, and a place whose episode ended takes the next.
-    # Alone or in a group (of another width, with places idle at the end) an episode must end
-    # the same way. Its figures may differ by float32 rounding of a
-    # differently vectorised program, grown over a closed-loop flight of hundreds of steps
-    # (measured: touchdowns 0.18 mm apart at most); 1 mm and one policy step leave room for
-    # that, a mixed-up episode or drone is centimetres and seconds off.
+    # Alone or in a group (of another width, with places idle at the end) an episode must be
+    # the same episode. A differently vectorised program rounds float32 differently, and a
+    # closed-loop flight grows that: measured, positions agree to 1e-6 m over the first 30
+    # policy steps, then drift apart to at most 3.8 mm by touchdown (touchdown errors 2.3 mm
+    # apart at most). So: the first 30 steps within 0.1 mm, the outcomes exact, touchdowns
+    # within 1 cm and one policy step; a mixed-up episode or drone is metres off from its start.
     from safeswarm.safety.barriers import SafetyConfig
     from safeswarm.scenario import load
 
     sc = load("single")
     alone = PybulletEpisodes(sc, "pretrained:single", SafetyConfig(), lockstep=1)
     group = PybulletEpisodes(sc, "pretrained:single", SafetyConfig(), lockstep=4)
+    ta, tb = [[] for _ in range(6)], [[] for _ in range(6)]
     try:
-        a, b = alone.run(0, 6, 5), group.run(0, 6, 5)
+        a, b = alone.episodes(0, 6, 5, ta), group.episodes(0, 6, 5, tb)
     finally:
         alone.close()
         group.close()
+    for e in range(6):
+        start_a, start_b = (np.array([f[0] for f in t[e][:31]]) for t in (ta, tb))
+        assert np.abs(start_a - start_b).max() < 1e-4, e
+    a, b = ({f: np.stack([getattr(m, f) for m in ms]) for f in ("success", "landed", "collisions", "error", "time")}
+            for ms in (a, b))
     assert a["success"].all()
-    for k in ("success", "landed", "collisions", "steps"):
+    for k in ("success", "landed", "collisions"):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    np.testing.assert_allclose(a["error"], b["error"], atol=1e-3)
+    np.testing.assert_allclose(a["error"], b["error"], atol=0.01)
     np.testing.assert_allclose(a["time"], b["time"], atol=1.01 / sc.policy_hz)
 
 

@@ -36,6 +36,7 @@ class ControlState:
     r_int_error: Array  # (N, 3) attitude integral
     prev_ang_vel: Array  # (N, 3) body rates of the previous step
     rotor_vel: Array  # (N, 4) rotor speeds (RPM)
+    rotor_cmd: Array  # (N, 4) the rotor speeds last commanded (RPM): what the rotors' lag chases
 
 
 def wrench_rows(packed) -> list[list[float]]:
@@ -92,7 +93,8 @@ def _chain(p: dict, cs: ControlState, pos, quat, vel, ang_vel_body, setpoint, fr
     h = jnp.sum(spin * w * RPM_TO_RAD)
     h_dot = jnp.sum(spin * w_dot * RPM_TO_RAD)
     torque_body = jnp.stack([ang_vel_body[1] * h, -ang_vel_body[0] * h, jnp.dot(rotor_torque, mix[-1]) + h_dot])
-    new = cs.replace(pos_err_i=pos_err_i, r_int_error=r_int, prev_ang_vel=ang_vel_body, rotor_vel=w + w_dot / freq)
+    new = cs.replace(pos_err_i=pos_err_i, r_int_error=r_int, prev_ang_vel=ang_vel_body, rotor_vel=w + w_dot / freq,
+                     rotor_cmd=cmd)
     return new, rotor_force, torque_body
 
 
@@ -140,7 +142,8 @@ class SwarmControl:
         rpm = np.stack([np.full(4, rotor_speed_for(curves[i], masses[i] * 9.81 / 4, np)) for i in range(n)])
         z3 = jnp.zeros((n, 3), jnp.float32)
         return ControlState(ref=jnp.concatenate([jnp.asarray(pos, jnp.float32), z3], -1), pos_err_i=z3,
-                            r_int_error=z3, prev_ang_vel=z3, rotor_vel=jnp.asarray(rpm, jnp.float32))
+                            r_int_error=z3, prev_ang_vel=z3, rotor_vel=jnp.asarray(rpm, jnp.float32),
+                            rotor_cmd=jnp.asarray(rpm, jnp.float32))
 
     @partial(jax.jit, static_argnums=0)
     def step(self, cs: ControlState, pos, quat, vel, ang_vel_world, cmd_vel) -> tuple[ControlState, Array]:

@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from safeswarm.pybullet.urdf import urdf_path
+from safeswarm.pybullet.urdf import model_inertia, urdf_path
 
 GRAVITY = 9.81  # crazyflow's gravity vector is (0, 0, −9.81)
 
@@ -81,8 +81,12 @@ class Scene:
         for i, model in enumerate(models):
             body = p.loadURDF(str(urdf_path(model, sc.drones.radius, sc.drones.height)), drone_pos[i].tolist(),
                               flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
-            p.changeDynamics(body, -1, mass=float(masses[i]), linearDamping=0.0, angularDamping=0.0,
-                             physicsClientId=c)
+            # Bullet recomputes the inertia from the collision shape when the mass changes (the
+            # cylinder gave 2-3x the model's): the model's own is passed again, unscaled, as the
+            # fast simulator keeps it under the episode's mass jitter.
+            inertia = np.diag(model_inertia(model)[1]).tolist()
+            p.changeDynamics(body, -1, mass=float(masses[i]), localInertiaDiagonal=inertia, linearDamping=0.0,
+                             angularDamping=0.0, physicsClientId=c)
             self.drones.append(body)
         n = len(models)
         self.kind = {self.floor: "floor"}

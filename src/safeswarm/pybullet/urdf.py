@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ import numpy as np
 from safeswarm.runtime import cache_dir
 
 
+@lru_cache(maxsize=None)  # read at every episode's scene
 def model_inertia(model: str) -> tuple[float, np.ndarray]:
     """Mass (kg) and inertia matrix (kg·m², 3×3) of a crazyflow drone model (first principles)."""
     from crazyflow.dynamics.core import load_fn_params
