@@ -4,6 +4,7 @@ import json
 import os
 import shutil
 import subprocess
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -123,3 +124,23 @@ def test_train_step_runs_as_a_training_run_whose_policy_flies(tmp_path):
     env = LandingEnv(load("single"), 2)
     _, obs = env.reset(jax.random.key(0))
     assert resolve(str(folders["single"]), env)(jax.random.key(1), obs.local).shape == (2, 1, 3)
+
+
+def test_the_suite_spread_over_worker_processes_gives_one_processs_results(tmp_path):
+    # `reproduce --jobs 2`: rows, PyBullet runs and recordings go to two spawned processes, each
+    # with its own JAX; every episode depends on its key only, so the report's numbers must be
+    # exactly one process's. The engines' fast-simulator figures are the SafeSwarm row's first
+    # episodes, which must equal flying those episodes on their own.
+    methods = [m for m in suite.METHODS if m.key in ("apf", "safeswarm")]
+    plan = suite.Plan(episodes=6, seed=2, batch=4)
+    one = suite.run_suite(plan, methods, ("static",), pybullet_episodes=2, out=tmp_path / "one", jobs=1,
+                          progress=False)
+    two = suite.run_suite(plan, methods, ("static",), pybullet_episodes=2, out=tmp_path / "two", jobs=2,
+                          progress=False)
+    assert [r.summary for r in one[0]] == [r.summary for r in two[0]]
+    assert all(r.summary["episodes"] == 6 for r in one[0])
+    assert one[1] == two[1] and [e["engine"] for e in one[1]] == ["fast simulator (JAX, crazyflow)", "PyBullet"]
+    alone = suite._row_task(suite.METHODS[0], "static", replace(plan, episodes=2))[0]
+    assert one[1][0]["summary"] == alone
+    assert [c for c, _ in one[2]] == [c for c, _ in two[2]] and all(p.is_file() for _, p in two[2])
+    assert any(p.suffix == ".gif" for _, p in two[2])

@@ -45,7 +45,7 @@ def _positive_int(text: str) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from safeswarm.env.landing_env import LandingEnv
-    from safeswarm.evaluation.runner import run_episodes
+    from safeswarm.evaluation.runner import run_episodes, worlds_per_device
     from safeswarm.evaluation.summary import format_table, summarize
     from safeswarm.policies import resolve
     from safeswarm.scenario import load, to_dict
@@ -67,7 +67,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if args.workers != 1 or args.ray_address or args.gui or args.lockstep:
             raise SafeSwarmError("--workers/--ray-address/--gui/--lockstep: only with --backend pybullet (the jax "
                                  "backend batches episodes instead: --batch)")
-        env = LandingEnv(sc, -(-min(args.batch, args.episodes) // args.devices), _safety(args.safety))
+        env = LandingEnv(sc, worlds_per_device(min(args.batch, args.episodes), args.devices), _safety(args.safety))
         policy = resolve(args.policy, env)
         metrics = run_episodes(env, policy, args.episodes, args.seed, progress=not args.quiet, devices=args.devices)
     summary = summarize(metrics, args.seed)
@@ -140,15 +140,13 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         trained = {f"pretrained:{name}": str(folder) for name, folder in folders.items()}
     episodes = args.episodes or (200 if args.quick else 1000)
     print(f"reproduce: {episodes} episodes per method and scenario, seed {args.seed}")
-    rows = suite.evaluate_suite(episodes, args.seed, args.batch, progress=not args.quiet, trained=trained,
-                                devices=args.devices)
     pb_episodes = args.pybullet_episodes if args.pybullet_episodes is not None else (10 if args.quick else 200)
-    engines = (suite.evaluate_engines(pb_episodes, args.seed, min(args.batch, episodes), args.workers,
-                                      progress=not args.quiet, trained=trained, devices=args.devices)
-               if pb_episodes > 0 else None)
-    images = suite.figures(out, rows, args.seed, animate=not args.no_animation, progress=not args.quiet)
+    plan = suite.Plan(episodes, args.seed, args.batch, args.devices, tuple((trained or {}).items()))
+    rows, engines, images = suite.run_suite(plan, pybullet_episodes=max(pb_episodes, 0), workers=args.workers,
+                                            out=out, animate=not args.no_animation, jobs=args.jobs,
+                                            progress=not args.quiet)
     md, page = suite.write_report(out, rows, images, suite.command_line(), episodes, args.seed,
-                                  time.perf_counter() - t0, engines=engines)
+                                  time.perf_counter() - t0, engines=engines or None)
     print(suite.terminal_summary(rows))
     print(f"wrote {md}, {page} and {out / 'results.json'} in {time.perf_counter() - t0:.0f} s")
     return 0
@@ -408,9 +406,12 @@ def build_parser() -> argparse.ArgumentParser:
                      "many updates (a smoke run of the pipeline; its policies are undertrained)")
     rp2.add_argument("--seed", type=int, default=0, help="evaluation seed (default: 0)")
     rp2.add_argument("--batch", type=_positive_int, default=1000, help="episodes run at once (default: 1000)")
-    rp2.add_argument("--devices", type=_positive_int, default=2,
-                     help="XLA host devices sharing each batch of the fast simulator (default: 2, both cores of "
-                          "a 2-core CPU)")
+    rp2.add_argument("--jobs", type=_positive_int, default=2,
+                     help="worker processes sharing the suite's rows, PyBullet runs and recordings (default: 2, "
+                          "both cores of a 2-core CPU: XLA compiles on one core, so two processes compile two "
+                          "programs at once; 1: everything in this process)")
+    rp2.add_argument("--devices", type=_positive_int, default=1,
+                     help="XLA host devices sharing each batch of the fast simulator, in each job (default: 1)")
     rp2.add_argument("--pybullet-episodes", type=int, help="episodes of SafeSwarm in PyBullet per scenario, beside "
                      "the fast simulator's on the same episodes (default: 200, 10 with --quick; 0: none)")
     rp2.add_argument("--workers", type=_positive_int, default=1, help="Ray workers for the PyBullet episodes "

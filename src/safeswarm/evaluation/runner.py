@@ -21,6 +21,11 @@ def episode_keys(seed: int, start: int, count: int) -> jax.Array:
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(start, start + count))
 
 
+def worlds_per_device(worlds: int, devices: int) -> int:
+    """Worlds each of `devices` devices holds so that together they hold at least `worlds`."""
+    return -(-worlds // devices)
+
+
 def _rollout(env: LandingEnv, act, keys: jax.Array) -> EpisodeMetrics:
     """Whole episodes from `keys`, `act(key, obs)` choosing every action."""
     s, obs = env.reset_from(keys)

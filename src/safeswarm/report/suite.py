@@ -14,6 +14,7 @@ import html
 import json
 import platform
 import sys
+from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -76,84 +77,266 @@ def shipped_names(methods=METHODS, scenarios=SCENARIOS) -> list[str]:
     return list(dict.fromkeys(p[len(PREFIX):] for p in specs if p.startswith(PREFIX) and _available(p)))
 
 
-def evaluate_suite(episodes: int, seed: int, batch: int, progress: bool = True, methods=METHODS,
-                   scenarios=SCENARIOS, trained: dict[str, str] | None = None, devices: int = 1) -> list[Row]:
-    """Every method on every scenario it is for. `trained`: `pretrained:NAME` -> a run folder
-    to fly instead (`reproduce --train`). `devices`: XLA devices sharing each batch."""
+@dataclass(frozen=True)
+class Plan:
+    """What every task of a suite needs, as plain data: tasks may run in worker processes."""
+
+    episodes: int
+    seed: int
+    batch: int
+    devices: int = 1  # XLA host devices sharing each batch, in whichever process runs it
+    trained: tuple[tuple[str, str], ...] = ()  # (pretrained:NAME, run folder): fly these instead
+
+    def policy(self, spec: str) -> str:
+        return dict(self.trained).get(spec, spec)
+
+
+def _row_task(method: Method, name: str, plan: Plan, progress: bool = False) -> tuple[dict, dict]:
+    """One method's episodes of one scenario: the summary and the per-episode metrics."""
     from safeswarm.env.landing_env import LandingEnv
-    from safeswarm.evaluation.runner import run_episodes
+    from safeswarm.evaluation.runner import run_episodes, worlds_per_device
     from safeswarm.evaluation.summary import summarize
     from safeswarm.policies import resolve
     from safeswarm.runtime import release_compiled_programs_if_crowded
     from safeswarm.safety import SafetyConfig
     from safeswarm.scenario import load
 
-    rows = []
-    for name in scenarios:
-        base = load(name)
-        for m in methods:
-            if name not in m.scenarios:
-                continue
-            release_compiled_programs_if_crowded()
-            policy = m.policy.format(scenario=name)
-            policy = (trained or {}).get(policy, policy)
-            if not _available(policy):
-                rows.append(Row(m, name, note=f"not shipped ({policy})"))
-                continue
-            sc = base if m.max_speed is None else replace(base, max_speed=m.max_speed).validate()
-            env = LandingEnv(sc, _per_device(min(batch, episodes), devices), SafetyConfig() if m.safety == "cbf" else None)
-            if progress:
-                print(f"  {name:<7} {m.label} ...", flush=True)
-            summary = summarize(run_episodes(env, resolve(policy, env), episodes, seed, progress=progress,
-                                             devices=devices), seed)
-            rows.append(Row(m, name, summary, note=policy))
-    _mark_significance(rows)
-    return rows
+    release_compiled_programs_if_crowded()
+    policy = plan.policy(method.policy.format(scenario=name))
+    base = load(name)
+    sc = base if method.max_speed is None else replace(base, max_speed=method.max_speed).validate()
+    env = LandingEnv(sc, worlds_per_device(min(plan.batch, plan.episodes), plan.devices),
+                     SafetyConfig() if method.safety == "cbf" else None)
+    metrics = run_episodes(env, resolve(policy, env), plan.episodes, plan.seed, progress=progress,
+                           devices=plan.devices)
+    return summarize(metrics, plan.seed), metrics
 
 
-def _per_device(worlds: int, devices: int) -> int:
-    return -(-worlds // devices)
-
-
-ENGINE_SCENARIOS = ("static", "moving")
-
-
-def evaluate_engines(episodes: int, seed: int, batch: int, workers: int = 1, progress: bool = True,
-                     scenarios=ENGINE_SCENARIOS, trained: dict[str, str] | None = None,
-                     devices: int = 1) -> list[dict]:
-    """SafeSwarm's shipped policy on the same first `episodes` held-out episodes in the fast
-    simulator and in PyBullet: one entry per scenario and engine. `batch`: the fast simulator's
-    worlds (pass the suite's, and its compiled program is reused; extra worlds are dropped)."""
-    from safeswarm.env.landing_env import LandingEnv
-    from safeswarm.evaluation.runner import run_episodes
+def _pybullet_task(name: str, policy: str, plan: Plan, episodes: int, workers: int, progress: bool = False) -> dict:
+    """SafeSwarm's policy on the first `episodes` held-out episodes of `name`, flown in PyBullet."""
     from safeswarm.evaluation.summary import summarize
-    from safeswarm.policies import resolve
     from safeswarm.pybullet.parallel import run_pybullet
     from safeswarm.runtime import release_compiled_programs_if_crowded
     from safeswarm.safety import SafetyConfig
     from safeswarm.scenario import load
 
-    out = []
-    for name in scenarios:
-        release_compiled_programs_if_crowded()
-        policy = f"pretrained:{name}"
-        policy = (trained or {}).get(policy, policy)
-        if not _available(policy):
-            out.append({"scenario": name, "engine": "–", "policy": policy, "summary": None,
-                        "note": f"not shipped ({policy})"})
-            continue
-        sc = load(name)
-        env = LandingEnv(sc, _per_device(batch, devices), SafetyConfig())
-        if progress:
-            print(f"  {name:<7} SafeSwarm, fast simulator and PyBullet ({episodes} episodes) ...", flush=True)
-        fast = summarize(run_episodes(env, resolve(policy, env), episodes, seed, progress=progress,
-                                      devices=devices), seed)
-        bullet = summarize(run_pybullet(sc, policy, SafetyConfig(), episodes, seed, workers=workers,
-                                        progress=progress), seed)
-        out.append({"scenario": name, "engine": "fast simulator (JAX, crazyflow)", "policy": policy, "summary": fast})
-        out.append({"scenario": name, "engine": "PyBullet", "policy": policy, "summary": bullet,
-                    "workers": workers})
+    release_compiled_programs_if_crowded()
+    return summarize(run_pybullet(load(name), policy, SafetyConfig(), episodes, plan.seed, workers=workers,
+                                  progress=progress), plan.seed)
+
+
+def _figure_task(method: Method, name: str, policy: str, plan: Plan, img: str, animate: bool
+                 ) -> list[tuple[str, str]]:
+    """Evaluation episode 0 of `name` under `method`, recorded: its 3D trajectory plot and, with
+    `animate`, its top-down animation (captions and paths)."""
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.evaluation.record import record
+    from safeswarm.policies import resolve
+    from safeswarm.report.trajectories import animate_top_down, plot_3d
+    from safeswarm.runtime import release_compiled_programs_if_crowded
+    from safeswarm.safety import SafetyConfig
+    from safeswarm.scenario import load
+
+    release_compiled_programs_if_crowded()
+    sc = load(name) if method.max_speed is None else replace(load(name), max_speed=method.max_speed)
+    env = LandingEnv(sc, 1, SafetyConfig() if method.safety == "cbf" else None)
+    rec = record(env, resolve(policy, env), 1, plan.seed, meta={"policy": policy})
+    out = [(f"{name}: 3D trajectories of evaluation episode 0, {method.label}",
+            str(plot_3d(rec, 0, Path(img) / f"trajectory-{name}.png")))]
+    if animate:
+        out.append((f"{name}: top-down animation of the same episode, {method.label}",
+                    str(animate_top_down(rec, 0, Path(img) / f"landing-{name}.gif"))))
     return out
+
+
+def _start_worker(devices: int) -> None:
+    """A worker process's JAX: its own host devices (not the parent's, whose XLA_FLAGS it
+    inherits) and the shared persistent compilation cache."""
+    import os
+    import re
+
+    os.environ["XLA_FLAGS"] = re.sub(r"--xla_force_host_platform_device_count=\d+", "",
+                                     os.environ.get("XLA_FLAGS", "")).strip()
+    from safeswarm.runtime import configure_jax
+
+    configure_jax(devices)
+
+
+def _timed(fn, *args):
+    """fn(*args) and the seconds it took, where it ran."""
+    import time
+
+    t = time.perf_counter()
+    out = fn(*args)
+    return time.perf_counter() - t, out
+
+
+class _Inline:
+    """The executor of `jobs=1`: each task runs in this process when submitted."""
+
+    def submit(self, fn, *args, **kwargs) -> Future:
+        f: Future = Future()
+        try:
+            f.set_result(fn(*args, **kwargs))
+        except BaseException as e:  # noqa: BLE001 (re-raised by result(), as a pool's would be)
+            f.set_exception(e)
+        return f
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _executor(jobs: int, devices: int):
+    if jobs <= 1:
+        return _Inline()
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # spawn: a fresh interpreter, so each worker's JAX starts with its own device count (a
+    # forked JAX runtime is not safe to use).
+    return ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_start_worker,
+                               initargs=(devices,))
+
+
+ENGINE_SCENARIOS = ("static", "moving")
+
+
+def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episodes: int = 0, workers: int = 1,
+              out: Path | None = None, animate: bool = True, jobs: int = 1, progress: bool = True
+              ) -> tuple[list[Row], list[dict], list[tuple[str, Path]]]:
+    """Every method on every scenario it is for (the rows), SafeSwarm's shipped policy in both
+    engines on the first `pybullet_episodes` of `static` and `moving` (the engines), and with
+    `out` the figures in `out/img`: training curves, a 3D trajectory per scenario, one animation.
+
+    `jobs` > 1 spreads the tasks over that many worker processes: XLA compiles a program on one
+    core, and this suite is mostly compiling on a first run, so two processes use both cores
+    where one process with two devices would leave one idle. Every episode depends only on its
+    key and every process compiles the same programs, so the results are the same for any
+    `jobs`. (Not quite for any `devices`: a device's share of the batch changes the compiled
+    program's shapes, hence its float rounding, which a closed-loop flight can grow.)"""
+    from concurrent.futures import as_completed
+
+    from tqdm import tqdm
+
+    from safeswarm.evaluation.summary import summarize
+
+    slots: list[Row] = []
+    tasks: list[tuple[float, str, tuple]] = []  # (estimated cost, what, (function, args)) — longest first
+    cost = {"static": 1.0, "moving": 1.0, "crowd": 2.0}
+    for name in scenarios:
+        for m in methods:
+            if name not in m.scenarios:
+                continue
+            policy = plan.policy(m.policy.format(scenario=name))
+            slots.append(Row(m, name, note=policy if _available(policy) else f"not shipped ({policy})"))
+            if _available(policy):
+                tasks.append((cost.get(name, 1.0) * (2.0 if m.safety == "cbf" else 1.0), f"{name} {m.label}",
+                              ("row", len(slots) - 1)))
+    engines_asked = [n for n in ENGINE_SCENARIOS if n in scenarios] if pybullet_episodes > 0 else []
+    in_pool = workers <= 1  # Ray workers are started from this process, not from a worker's
+    for name in engines_asked:
+        policy = plan.policy(f"pretrained:{name}")
+        if _available(policy) and in_pool:
+            tasks.append((3.0, f"{name} SafeSwarm in PyBullet", ("pybullet", name)))
+    showcase = {}
+    if out is not None:
+        img = out / "img"
+        img.mkdir(parents=True, exist_ok=True)
+        animated = "crowd" if "crowd" in scenarios else (scenarios[0] if scenarios else None)
+        for name in scenarios:  # SafeSwarm where shipped; otherwise the best row, known after the rows
+            ours = next((r for r in slots if r.scenario == name and r.method.key == "safeswarm"
+                         and not r.note.startswith("not shipped")), None)
+            if ours is not None:
+                showcase[name] = ours
+                tasks.append((3.0 if animate and name == animated else 1.5, f"recording {name}", ("figure", name)))
+
+    def call(kind, arg):
+        if kind == "row":
+            r = slots[arg]
+            return _row_task, (r.method, r.scenario, plan, jobs <= 1 and progress)
+        if kind == "pybullet":
+            return _pybullet_task, (arg, plan.policy(f"pretrained:{arg}"), plan, pybullet_episodes, 1,
+                                    jobs <= 1 and progress)
+        r = showcase[arg]
+        return _figure_task, (r.method, arg, r.note, plan, str(out / "img"), animate and arg == animated)
+
+    results: dict[tuple, object] = {}
+    tasks.sort(key=lambda t: -t[0])
+    with _executor(jobs, plan.devices) as pool, \
+            tqdm(total=len(tasks), unit="task", disable=not progress or jobs <= 1, desc="reproduce") as bar:
+        futures = {}
+        for _, label, what in tasks:
+            if progress and jobs <= 1:
+                print(f"  {label} ...", flush=True)
+            fn, args = call(*what)
+            futures[pool.submit(_timed, fn, *args)] = (label, what)
+        for f in as_completed(futures):
+            label, what = futures[f]
+            seconds, results[what] = f.result()
+            bar.update(1)
+            if progress and jobs > 1:
+                bar.write(f"  done: {label} ({seconds:.0f} s)")
+        rows = []
+        for i, r in enumerate(slots):
+            if ("row", i) in results:
+                r.summary = results[("row", i)][0]
+            rows.append(r)
+        late = []  # scenarios without SafeSwarm: their figures show the best row, now known
+        if out is not None:
+            for name in scenarios:
+                if name not in showcase:
+                    best = max((r for r in rows if r.scenario == name and r.summary is not None),
+                               key=lambda r: r.summary["success_rate"], default=None)
+                    if best is not None:
+                        showcase[name] = best
+                        late.append(name)
+        for name in late:
+            fn, args = call("figure", name)
+            results[("figure", name)] = pool.submit(fn, *args).result()
+    _mark_significance(rows)
+
+    engines: list[dict] = []
+    for name in engines_asked:
+        policy = plan.policy(f"pretrained:{name}")
+        if not _available(policy):
+            engines.append({"scenario": name, "engine": "–", "policy": policy, "summary": None,
+                            "note": f"not shipped ({policy})"})
+            continue
+        ours = next((i for i, r in enumerate(slots) if r.scenario == name and r.method.key == "safeswarm"), None)
+        if ours is not None and ("row", ours) in results and pybullet_episodes <= plan.episodes:
+            # The first episodes of the row already flown are those episodes: each depends on its key only.
+            fast = summarize({k: v[:pybullet_episodes] for k, v in results[("row", ours)][1].items()}, plan.seed)
+        else:
+            fast = _row_task(METHODS[0], name, replace(plan, episodes=pybullet_episodes), progress)[0]
+        if ("pybullet", name) in results:
+            bullet = results[("pybullet", name)]
+        else:  # over Ray, from this process
+            if progress:
+                print(f"  {name} SafeSwarm in PyBullet ({pybullet_episodes} episodes, {workers} Ray workers) ...",
+                      flush=True)
+            bullet = _pybullet_task(name, policy, plan, pybullet_episodes, workers, progress)
+        engines.append({"scenario": name, "engine": "fast simulator (JAX, crazyflow)", "policy": policy,
+                        "summary": fast})
+        engines.append({"scenario": name, "engine": "PyBullet", "policy": policy, "summary": bullet,
+                        "workers": workers})
+
+    images: list[tuple[str, Path]] = []
+    if out is not None:
+        images = _training_figures(out / "img", rows)
+        for name in scenarios:
+            images += [(caption, Path(path)) for caption, path in results.get(("figure", name), [])]
+    return rows, engines, images
+
+
+def evaluate_suite(episodes: int, seed: int, batch: int, progress: bool = True, methods=METHODS,
+                   scenarios=SCENARIOS, trained: dict[str, str] | None = None, devices: int = 1,
+                   jobs: int = 1) -> list[Row]:
+    """The rows alone (`run_suite` without engines or figures)."""
+    plan = Plan(episodes, seed, batch, devices, tuple((trained or {}).items()))
+    return run_suite(plan, methods, scenarios, jobs=jobs, progress=progress)[0]
 
 
 ENGINE_HEAD = ("scenario", "engine", "episode success %", "drone success %", "precision cm", "landing time s",
@@ -319,22 +502,13 @@ def _showcase(rows: list[Row], scenario: str) -> Row | None:
     return max(candidates, key=lambda r: r.summary["success_rate"], default=None)
 
 
-def figures(out: Path, rows: list[Row], seed: int, animate: bool = True, progress: bool = True
-            ) -> list[tuple[str, Path]]:
-    """Training curves of the shipped SafeSwarm policies, a 3D trajectory per scenario, and a
-    top-down animation of `crowd` (or the first scenario) — each from evaluation episode 0."""
-    from safeswarm.env.landing_env import LandingEnv
-    from safeswarm.evaluation.record import record
-    from safeswarm.policies import resolve
+def _training_figures(img: Path, rows: list[Row]) -> list[tuple[str, Path]]:
+    """The training curves of each shipped SafeSwarm policy whose run log is in its folder."""
     from safeswarm.policies.pretrained import policy_folder
     from safeswarm.report.training import training_figure
-    from safeswarm.report.trajectories import animate_top_down, plot_3d
-    from safeswarm.safety import SafetyConfig
-    from safeswarm.scenario import load
 
-    img = out / "img"
     img.mkdir(parents=True, exist_ok=True)
-    images: list[tuple[str, Path]] = []
+    images = []
     for r in rows:
         if r.method.key == "safeswarm" and r.summary is not None:
             run = policy_folder(r.note)
@@ -342,22 +516,26 @@ def figures(out: Path, rows: list[Row], seed: int, animate: bool = True, progres
                 path = training_figure(run, img / f"training-{r.scenario}.png")
                 images.append((f"Training of the {r.scenario} policy ({r.note}): agent reward, value loss, "
                                f"episode success and collision rate", path))
+    return images
+
+
+def figures(out: Path, rows: list[Row], seed: int, animate: bool = True, progress: bool = True
+            ) -> list[tuple[str, Path]]:
+    """The figures of rows already evaluated: training curves of the shipped SafeSwarm
+    policies, a 3D trajectory per scenario, and a top-down animation of `crowd` (or the first
+    scenario) — each from evaluation episode 0 of the row `_showcase` picks."""
+    img = out / "img"
+    images = _training_figures(img, rows)
     scenarios = list(dict.fromkeys(r.scenario for r in rows))
     animated = "crowd" if "crowd" in scenarios else (scenarios[0] if scenarios else None)
     for name in scenarios:
         r = _showcase(rows, name)
         if r is None:
             continue
-        sc = load(name) if r.method.max_speed is None else replace(load(name), max_speed=r.method.max_speed)
-        env = LandingEnv(sc, 1, SafetyConfig() if r.method.safety == "cbf" else None)
         if progress:
             print(f"  recording {name}: {r.method.label}", flush=True)
-        rec = record(env, resolve(r.note, env), 1, seed, meta={"policy": r.note})
-        images.append((f"{name}: 3D trajectories of evaluation episode 0, {r.method.label}",
-                       plot_3d(rec, 0, img / f"trajectory-{name}.png")))
-        if animate and name == animated:
-            images.append((f"{name}: top-down animation of the same episode, {r.method.label}",
-                           animate_top_down(rec, 0, img / f"landing-{name}.gif")))
+        images += [(caption, Path(path)) for caption, path in
+                   _figure_task(r.method, name, r.note, Plan(1, seed, 1), str(img), animate and name == animated)]
     return images
 
 
