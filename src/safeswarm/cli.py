@@ -193,9 +193,10 @@ def cmd_bench_pybullet(args: argparse.Namespace) -> int:
     for r in rows:
         speedup = ""
         if r["engine"] == "pybullet" and r["workers"] == 1:
-            alone.setdefault(r["drones"], r["drone_steps_per_s"])  # the first width asked: the baseline
             one_worker[(r["drones"], r["lockstep"])] = r["drone_steps_per_s"]
-            if r["drone_steps_per_s"] != alone[r["drones"]]:
+            if r["drones"] not in alone:  # the first width asked: the baseline of the others
+                alone[r["drones"]] = r["drone_steps_per_s"]
+            else:
                 speedup = f"  {r['drone_steps_per_s'] / alone[r['drones']]:.2f}x lockstep {args.lockstep[0]}"
         elif r["engine"] == "pybullet" and (r["drones"], r["lockstep"]) in one_worker:
             speedup = f"  {r['drone_steps_per_s'] / one_worker[(r['drones'], r['lockstep'])]:.2f}x one worker"

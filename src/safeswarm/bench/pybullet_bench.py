@@ -25,7 +25,7 @@ def bench_serial(sc, episodes: int, lockstep: int, seed: int = 0) -> dict:
 
     runner = PybulletEpisodes(sc, "apf", SafetyConfig(), lockstep=lockstep)
     try:
-        runner.run(0, 1, seed + 1)  # compile
+        runner.run(0, runner.warm_up_episodes, seed + 1)  # compile every path the run takes
         t = time.perf_counter()
         m = runner.run(0, episodes, seed)
         dt = time.perf_counter() - t
@@ -39,7 +39,7 @@ def bench_ray(sc, episodes: int, workers: int, lockstep: int, seed: int = 0) -> 
 
     pool = RayPool(sc, "apf", SafetyConfig(), workers, lockstep=lockstep)
     try:
-        pool.run(workers * lockstep, seed + 1, progress=False)  # compile in every worker
+        pool.warm_up(seed + 1)  # compile in every worker
         t = time.perf_counter()
         m = pool.run(episodes, seed, progress=False)
         dt = time.perf_counter() - t

@@ -93,6 +93,12 @@ class PybulletEpisodes:
                                     scenario.physics_hz)
         self.clients = [connect(gui)] + [connect(False) for _ in range(self.width - 1)]
 
+    @property
+    def warm_up_episodes(self) -> int:
+        """Episodes whose flight compiles every path a run takes: the first start, and where a
+        chunk holds more episodes than places, a refill."""
+        return self.width + 1 if self.width < self.chunk else 1
+
     # -- the JAX world's parts of a step (every place at once) ---------------------------------
     @partial(jax.jit, static_argnums=0)
     def _perceive(self, s):

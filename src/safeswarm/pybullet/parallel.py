@@ -88,12 +88,20 @@ class RayPool:
             def ready(self):
                 return self.runner.chunk
 
+            def warm_up(self, seed):
+                return self.runner.run(0, self.runner.warm_up_episodes, seed)
+
             def run(self, start, count, seed):
                 return self.runner.run(start, count, seed)
 
         safe = None if safety is None else asdict(safety)
         self.actors = [Worker.remote(to_dict(scenario), policy, safe, lockstep) for _ in range(workers)]
         self.chunk = self._get([a.ready.remote() for a in self.actors])[0]
+
+    def warm_up(self, seed: int) -> None:
+        """Every worker flies `PybulletEpisodes.warm_up_episodes` of `seed`, so that what
+        follows runs without compiling."""
+        self._get([a.warm_up.remote(seed) for a in self.actors])
 
     def _get(self, refs):
         try:
