@@ -273,12 +273,17 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
                 print(f"  {label} ...", flush=True)
             fn, args = call(*what)
             futures[pool.submit(_timed, fn, *args)] = (label, what)
-        for f in as_completed(futures):
-            label, what = futures[f]
-            seconds, results[what] = f.result()
-            bar.update(1)
-            if progress and jobs > 1:
-                bar.write(f"  done: {label} ({seconds:.0f} s)")
+        try:
+            for f in as_completed(futures):
+                label, what = futures[f]
+                seconds, results[what] = f.result()
+                bar.update(1)
+                if progress and jobs > 1:
+                    bar.write(f"  done: {label} ({seconds:.0f} s)")
+        except BaseException:  # a failed task (or Ctrl-C): the queued ones are not started
+            for f in futures:
+                f.cancel()
+            raise
         rows = []
         for i, r in enumerate(slots):
             if ("row", i) in results:
