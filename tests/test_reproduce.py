@@ -144,3 +144,14 @@ def test_the_suite_spread_over_worker_processes_gives_one_processs_results(tmp_p
     assert one[1][0]["summary"] == alone
     assert [c for c, _ in one[2]] == [c for c, _ in two[2]] and all(p.is_file() for _, p in two[2])
     assert any(p.suffix == ".gif" for _, p in two[2])
+
+
+def test_without_safeswarm_the_figures_show_the_best_row(tmp_path):
+    methods = [m for m in suite.METHODS if m.key in ("apf", "apf_cbf")]
+    rows, engines, images = suite.run_suite(suite.Plan(episodes=4, seed=1, batch=4), methods, ("static",),
+                                            pybullet_episodes=2, out=tmp_path, animate=False, progress=False)
+    best = max(rows, key=lambda r: r.summary["success_rate"])
+    assert [c for c, _ in images] == [f"static: 3D trajectories of evaluation episode 0, {best.method.label}"]
+    assert images[0][1].is_file()
+    fast = next(e for e in engines if e["engine"].startswith("fast"))  # SafeSwarm not among the rows: flown apart
+    assert fast["summary"]["episodes"] == 2

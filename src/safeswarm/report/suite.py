@@ -224,7 +224,7 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
     from safeswarm.evaluation.summary import summarize
 
     slots: list[Row] = []
-    tasks: list[tuple[float, str, tuple]] = []  # (estimated cost, what, (function, args)) — longest first
+    tasks: list[tuple[float, str, tuple]] = []  # (estimated cost, label, (kind, argument)): longest first
     cost = {"static": 1.0, "moving": 1.0, "crowd": 2.0}
     for name in scenarios:
         for m in methods:
@@ -292,12 +292,10 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
         late = []  # scenarios without SafeSwarm: their figures show the best row, now known
         if out is not None:
             for name in scenarios:
-                if name not in showcase:
-                    best = max((r for r in rows if r.scenario == name and r.summary is not None),
-                               key=lambda r: r.summary["success_rate"], default=None)
-                    if best is not None:
-                        showcase[name] = best
-                        late.append(name)
+                best = None if name in showcase else _showcase(rows, name)
+                if best is not None:
+                    showcase[name] = best
+                    late.append(name)
         for name in late:
             fn, args = call("figure", name)
             results[("figure", name)] = pool.submit(fn, *args).result()
