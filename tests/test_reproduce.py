@@ -140,7 +140,7 @@ def test_the_suite_spread_over_worker_processes_gives_one_processs_results(tmp_p
     assert [r.summary for r in one[0]] == [r.summary for r in two[0]]
     assert all(r.summary["episodes"] == 6 for r in one[0])
     assert one[1] == two[1] and [e["engine"] for e in one[1]] == ["fast simulator (JAX, crazyflow)", "PyBullet"]
-    alone = suite._row_task(suite.METHODS[0], "static", replace(plan, episodes=2))[0]
+    alone = suite._row_task(suite.METHODS[0], "static", "pretrained:static", replace(plan, episodes=2))[0]
     assert one[1][0]["summary"] == alone
     assert [c for c, _ in one[2]] == [c for c, _ in two[2]] and all(p.is_file() for _, p in two[2])
     assert any(p.suffix == ".gif" for _, p in two[2])

@@ -146,7 +146,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
                                             out=out, animate=not args.no_animation, jobs=args.jobs,
                                             progress=not args.quiet)
     md, page = suite.write_report(out, rows, images, suite.command_line(), episodes, args.seed,
-                                  time.perf_counter() - t0, engines=engines or None)
+                                  time.perf_counter() - t0, engines=engines)
     print(suite.terminal_summary(rows))
     print(f"wrote {md}, {page} and {out / 'results.json'} in {time.perf_counter() - t0:.0f} s")
     return 0

@@ -91,22 +91,27 @@ class Plan:
         return dict(self.trained).get(spec, spec)
 
 
-def _row_task(method: Method, name: str, plan: Plan, progress: bool = False) -> tuple[dict, dict]:
-    """One method's episodes of one scenario: the summary and the per-episode metrics."""
+def _method_env(method: Method, name: str, worlds: int):
+    """Scenario `name` as `method` flies it (its speed limit, its safety layer or none), `worlds` at once."""
     from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.safety import SafetyConfig
+    from safeswarm.scenario import load
+
+    sc = load(name)
+    if method.max_speed is not None:
+        sc = replace(sc, max_speed=method.max_speed).validate()
+    return LandingEnv(sc, worlds, SafetyConfig() if method.safety == "cbf" else None)
+
+
+def _row_task(method: Method, name: str, policy: str, plan: Plan, progress: bool = False) -> tuple[dict, dict]:
+    """`policy` flown as `method` on `plan.episodes` of `name`: the summary and the per-episode metrics."""
     from safeswarm.evaluation.runner import run_episodes, worlds_per_device
     from safeswarm.evaluation.summary import summarize
     from safeswarm.policies import resolve
     from safeswarm.runtime import release_compiled_programs_if_crowded
-    from safeswarm.safety import SafetyConfig
-    from safeswarm.scenario import load
 
     release_compiled_programs_if_crowded()
-    policy = plan.policy(method.policy.format(scenario=name))
-    base = load(name)
-    sc = base if method.max_speed is None else replace(base, max_speed=method.max_speed).validate()
-    env = LandingEnv(sc, worlds_per_device(min(plan.batch, plan.episodes), plan.devices),
-                     SafetyConfig() if method.safety == "cbf" else None)
+    env = _method_env(method, name, worlds_per_device(min(plan.batch, plan.episodes), plan.devices))
     metrics = run_episodes(env, resolve(policy, env), plan.episodes, plan.seed, progress=progress,
                            devices=plan.devices)
     return summarize(metrics, plan.seed), metrics
@@ -129,17 +134,13 @@ def _figure_task(method: Method, name: str, policy: str, plan: Plan, img: str, a
                  ) -> list[tuple[str, str]]:
     """Evaluation episode 0 of `name` under `method`, recorded: its 3D trajectory plot and, with
     `animate`, its top-down animation (captions and paths)."""
-    from safeswarm.env.landing_env import LandingEnv
     from safeswarm.evaluation.record import record
     from safeswarm.policies import resolve
     from safeswarm.report.trajectories import animate_top_down, plot_3d
     from safeswarm.runtime import release_compiled_programs_if_crowded
-    from safeswarm.safety import SafetyConfig
-    from safeswarm.scenario import load
 
     release_compiled_programs_if_crowded()
-    sc = load(name) if method.max_speed is None else replace(load(name), max_speed=method.max_speed)
-    env = LandingEnv(sc, 1, SafetyConfig() if method.safety == "cbf" else None)
+    env = _method_env(method, name, 1)
     rec = record(env, resolve(policy, env), 1, plan.seed, meta={"policy": policy})
     out = [(f"{name}: 3D trajectories of evaluation episode 0, {method.label}",
             str(plot_3d(rec, 0, Path(img) / f"trajectory-{name}.png")))]
@@ -204,6 +205,11 @@ def _executor(jobs: int, devices: int):
 ENGINE_SCENARIOS = ("static", "moving")
 
 
+def _animated(scenarios) -> str | None:
+    """The scenario whose recording is also animated: `crowd`, or the first."""
+    return "crowd" if "crowd" in scenarios else next(iter(scenarios), None)
+
+
 def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episodes: int = 0, workers: int = 1,
               out: Path | None = None, animate: bool = True, jobs: int = 1, progress: bool = True
               ) -> tuple[list[Row], list[dict], list[tuple[str, Path]]]:
@@ -224,6 +230,7 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
     from safeswarm.evaluation.summary import summarize
 
     slots: list[Row] = []
+    flown: set[int] = set()  # the slots whose policy exists
     tasks: list[tuple[float, str, tuple]] = []  # (estimated cost, label, (kind, argument)): longest first
     cost = {"static": 1.0, "moving": 1.0, "crowd": 2.0}
     for name in scenarios:
@@ -233,22 +240,23 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
             policy = plan.policy(m.policy.format(scenario=name))
             slots.append(Row(m, name, note=policy if _available(policy) else f"not shipped ({policy})"))
             if _available(policy):
+                flown.add(len(slots) - 1)
                 tasks.append((cost.get(name, 1.0) * (2.0 if m.safety == "cbf" else 1.0), f"{name} {m.label}",
                               ("row", len(slots) - 1)))
-    engines_asked = [n for n in ENGINE_SCENARIOS if n in scenarios] if pybullet_episodes > 0 else []
+    engine_policy = ({n: plan.policy(f"pretrained:{n}") for n in ENGINE_SCENARIOS if n in scenarios}
+                     if pybullet_episodes > 0 else {})
     in_pool = workers <= 1  # Ray workers are started from this process, not from a worker's
-    for name in engines_asked:
-        policy = plan.policy(f"pretrained:{name}")
+    for name, policy in engine_policy.items():
         if _available(policy) and in_pool:
             tasks.append((3.0, f"{name} SafeSwarm in PyBullet", ("pybullet", name)))
     showcase = {}
-    if out is not None:
-        img = out / "img"
+    animated = _animated(scenarios)
+    img = None if out is None else out / "img"
+    if img is not None:
         img.mkdir(parents=True, exist_ok=True)
-        animated = "crowd" if "crowd" in scenarios else (scenarios[0] if scenarios else None)
         for name in scenarios:  # SafeSwarm where shipped; otherwise the best row, known after the rows
-            ours = next((r for r in slots if r.scenario == name and r.method.key == "safeswarm"
-                         and not r.note.startswith("not shipped")), None)
+            ours = next((slots[i] for i in sorted(flown)
+                         if slots[i].scenario == name and slots[i].method.key == "safeswarm"), None)
             if ours is not None:
                 showcase[name] = ours
                 tasks.append((3.0 if animate and name == animated else 1.5, f"recording {name}", ("figure", name)))
@@ -256,12 +264,11 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
     def call(kind, arg):
         if kind == "row":
             r = slots[arg]
-            return _row_task, (r.method, r.scenario, plan, jobs <= 1 and progress)
+            return _row_task, (r.method, r.scenario, r.note, plan, jobs <= 1 and progress)
         if kind == "pybullet":
-            return _pybullet_task, (arg, plan.policy(f"pretrained:{arg}"), plan, pybullet_episodes, 1,
-                                    jobs <= 1 and progress)
+            return _pybullet_task, (arg, engine_policy[arg], plan, pybullet_episodes, 1, jobs <= 1 and progress)
         r = showcase[arg]
-        return _figure_task, (r.method, arg, r.note, plan, str(out / "img"), animate and arg == animated)
+        return _figure_task, (r.method, arg, r.note, plan, str(img), animate and arg == animated)
 
     results: dict[tuple, object] = {}
     tasks.sort(key=lambda t: -t[0])
@@ -290,7 +297,7 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
                 r.summary = results[("row", i)][0]
             rows.append(r)
         late = []  # scenarios without SafeSwarm: their figures show the best row, now known
-        if out is not None:
+        if img is not None:
             for name in scenarios:
                 best = None if name in showcase else _showcase(rows, name)
                 if best is not None:
@@ -302,8 +309,7 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
     _mark_significance(rows)
 
     engines: list[dict] = []
-    for name in engines_asked:
-        policy = plan.policy(f"pretrained:{name}")
+    for name, policy in engine_policy.items():
         if not _available(policy):
             engines.append({"scenario": name, "engine": "–", "policy": policy, "summary": None,
                             "note": f"not shipped ({policy})"})
@@ -313,7 +319,7 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
             # The first episodes of the row already flown are those episodes: each depends on its key only.
             fast = summarize({k: v[:pybullet_episodes] for k, v in results[("row", ours)][1].items()}, plan.seed)
         else:
-            fast = _row_task(METHODS[0], name, replace(plan, episodes=pybullet_episodes), progress)[0]
+            fast = _row_task(METHODS[0], name, policy, replace(plan, episodes=pybullet_episodes), progress)[0]
         if ("pybullet", name) in results:
             bullet = results[("pybullet", name)]
         else:  # over Ray, from this process
@@ -327,8 +333,8 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
                         "workers": workers})
 
     images: list[tuple[str, Path]] = []
-    if out is not None:
-        images = _training_figures(out / "img", rows)
+    if img is not None:
+        images = _training_figures(img, rows)
         for name in scenarios:
             images += [(caption, Path(path)) for caption, path in results.get(("figure", name), [])]
     return rows, engines, images
@@ -530,7 +536,7 @@ def figures(out: Path, rows: list[Row], seed: int, animate: bool = True, progres
     img = out / "img"
     images = _training_figures(img, rows)
     scenarios = list(dict.fromkeys(r.scenario for r in rows))
-    animated = "crowd" if "crowd" in scenarios else (scenarios[0] if scenarios else None)
+    animated = _animated(scenarios)
     for name in scenarios:
         r = _showcase(rows, name)
         if r is None:
