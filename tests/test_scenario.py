@@ -86,6 +86,9 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
     assert "unknown name" in capsys.readouterr().err
     assert main(["reproduce", "--train-updates", "2", "--out", str(tmp_path / "rep")]) == 2
     assert "only with --train" in capsys.readouterr().err
+    assert main(["reproduce", "--pybullet-episodes", "-3", "--out", str(tmp_path / "rep")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--pybullet-episodes: must be >= 0" in err and not (tmp_path / "rep").exists()
     a_file = tmp_path / "a-file"
     a_file.write_text("mine")
     assert main(["record", "--scenario", "single", "--out", str(a_file)]) == 2

@@ -129,6 +129,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     if args.train_updates is not None and not args.train:
         raise SafeSwarmError("--train-updates: only with --train")
+    if args.pybullet_episodes is not None and args.pybullet_episodes < 0:
+        raise SafeSwarmError(f"--pybullet-episodes: must be >= 0 (0: none), got {args.pybullet_episodes}")
     out = _out_folder(args.out)
     trained = None
     if args.train:
@@ -142,7 +144,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     print(f"reproduce: {episodes} episodes per method and scenario, seed {args.seed}")
     pb_episodes = args.pybullet_episodes if args.pybullet_episodes is not None else (10 if args.quick else 200)
     plan = suite.Plan(episodes, args.seed, args.batch, args.devices, tuple((trained or {}).items()))
-    rows, engines, images = suite.run_suite(plan, pybullet_episodes=max(pb_episodes, 0), workers=args.workers,
+    rows, engines, images = suite.run_suite(plan, pybullet_episodes=pb_episodes, workers=args.workers,
                                             out=out, animate=not args.no_animation, jobs=args.jobs,
                                             progress=not args.quiet)
     md, page = suite.write_report(out, rows, images, suite.command_line(), episodes, args.seed,
