@@ -118,6 +118,51 @@ def test_two_devices_fly_the_same_episodes():
     np.testing.assert_allclose(a["error"], b["error"], atol=1e-4)
 
 
+def test_policies_of_different_kinds_fly_as_one_program_exactly_as_alone():
+    # `one_program`: the potential field and two learned actors (MAPPO's tanh, PPO's clip)
+    # switched by a parameter give each policy's own actions, and all the episodes they fly
+    # compile one evaluation program, not three.
+    from safeswarm.evaluation import runner
+    from safeswarm.policies import one_program
+    from safeswarm.safety import SafetyConfig
+
+    env = LandingEnv(load("static"), 4, SafetyConfig())
+    alone = [resolve(name, env) for name in ("pretrained:static", "pretrained:ppo-cbf", "apf")]
+    together = one_program(alone)
+    _, obs = env.reset(jax.random.key(3))
+    for a, b in zip(alone, together):
+        np.testing.assert_allclose(b(jax.random.key(0), obs.local), a(jax.random.key(0), obs.local), atol=1e-6)
+    before = runner._run_batch._cache_size()
+    flown = [run_episodes(env, policy, 4, seed=1, progress=False) for policy in together]
+    assert runner._run_batch._cache_size() == before + 1
+    apf = run_episodes(env, alone[2], 4, seed=1, progress=False)
+    for k in ("success", "landed", "collisions", "steps"):
+        np.testing.assert_array_equal(flown[2][k], apf[k], err_msg=k)
+    np.testing.assert_allclose(flown[2]["error"], apf["error"], atol=1e-4)
+
+
+def test_a_recording_is_the_evaluators_own_episode():
+    # The frames come from the evaluation's own program: episode 0 of a batch of 6, recorded,
+    # ends as that episode's metrics say, and `record` (one world) shows the same flight.
+    from safeswarm.evaluation.record import record, recording_of
+    from safeswarm.evaluation.runner import run_recorded
+
+    sc = load("static")
+    env = LandingEnv(sc, 6)
+    metrics, frames = run_recorded(env, resolve("apf", env), 6, seed=4, keep=1, progress=False)
+    rec = recording_of(frames, metrics["steps"][:1], sc, 4)
+    steps = int(metrics["steps"][0])
+    assert rec.drone_pos.shape == (1, steps + 1, sc.n_drones, 3) and rec.steps[0] == steps
+    np.testing.assert_array_equal(rec.status[0, -1] == 1, metrics["landed"][0])
+    np.testing.assert_allclose(rec.touchdown_error[0][metrics["landed"][0]],
+                               metrics["error"][0][metrics["landed"][0]], atol=1e-6)
+    assert (rec.status[0, 0] == 0).all() and np.isfinite(rec.drone_pos).all()
+    one = record(LandingEnv(sc, 1), resolve("apf", LandingEnv(sc, 1)), 1, seed=4)
+    assert one.steps[0] == steps
+    np.testing.assert_allclose(one.drone_pos[0], rec.drone_pos[0], atol=1e-3)
+    np.testing.assert_array_equal(one.cyl, rec.cyl)
+
+
 def test_wilson_interval_known_values():
     low, high = wilson(8, 10)
     assert low == pytest.approx(0.4902, abs=1e-4) and high == pytest.approx(0.9433, abs=1e-4)

@@ -36,8 +36,8 @@ def test_report_builds_from_a_tiny_suite_and_renders_in_chromium(tmp_path):
             pytest.fail("SAFESWARM_BROWSER_TESTS is set but no chromium is installed")
         pytest.skip("no chromium here (CI installs it)")
     methods = [m for m in suite.METHODS if m.key in ("apf", "apf_cbf", "safeswarm")]
-    rows = suite.evaluate_suite(4, seed=3, batch=4, progress=False, methods=methods, scenarios=("static",))
-    images = suite.figures(tmp_path, rows, seed=3, progress=False)
+    rows, _, images = suite.run_suite(suite.Plan(4, seed=3, batch=4), methods, ("static",), out=tmp_path,
+                                      progress=False)
     md, page = suite.write_report(tmp_path, rows, images, "safeswarm reproduce --test", 4, 3, 1.0)
     results = json.loads((tmp_path / "results.json").read_text())
     assert {r["method"] for r in results["rows"]} == {"apf", "apf_cbf", "safeswarm"}
@@ -140,8 +140,8 @@ def test_the_suite_spread_over_worker_processes_gives_one_processs_results(tmp_p
     assert [r.summary for r in one[0]] == [r.summary for r in two[0]]
     assert all(r.summary["episodes"] == 6 for r in one[0])
     assert one[1] == two[1] and [e["engine"] for e in one[1]] == ["fast simulator (JAX, crazyflow)", "PyBullet"]
-    alone = suite._row_task(suite.METHODS[0], "static", "pretrained:static", replace(plan, episodes=2))[0]
-    assert one[1][0]["summary"] == alone
+    alone = suite._rows_task("static", ((suite.METHODS[0], "pretrained:static"),), replace(plan, episodes=2))[0]
+    assert one[1][0]["summary"] == alone[0] and alone[2] is None
     assert [c for c, _ in one[2]] == [c for c, _ in two[2]] and all(p.is_file() for _, p in two[2])
     assert any(p.suffix == ".gif" for _, p in two[2])
 

@@ -123,30 +123,12 @@ def test_resume_continues_exactly_as_the_uninterrupted_run(tmp_path):
         train(sc, replace(TINY, lr=TINY.lr / 2), None, tmp_path / "b", progress=False)
 
 
-class Fly:
-    """A learned policy as `policy(params, key, obs)`, for `run_episodes(..., params=tree)`."""
-
-    meta: dict = {}
-
-    def __call__(self, params, key, obs):
-        from safeswarm.policies.learned import actor_action
-
-        return actor_action(self.meta, params, obs)
-
-
-def _policy_tree(folder, env, fly: Fly):
-    from safeswarm.policies.learned import read_policy
-
-    tree, meta = read_policy(folder, env)
-    fly.meta = meta
-    return tree
-
-
 def test_mappo_learns_to_land_one_drone_within_minutes(tmp_path):
     """From a fresh actor to landing: success of the deterministic policy on held-out
     evaluation episodes, before training and after 160 updates (about 1.5 minutes here)."""
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.evaluation.runner import run_episodes
+    from safeswarm.policies import resolve
     from safeswarm.safety import SafetyConfig
 
     sc = load("single")
@@ -155,9 +137,8 @@ def test_mappo_learns_to_land_one_drone_within_minutes(tmp_path):
     history = train(sc, cfg, SafetyConfig(), tmp_path / "run", progress=False)
     env = LandingEnv(sc, 200, SafetyConfig())
     # The policies' weights go in as arguments of one compiled program, not as constants of two.
-    fly = Fly()
-    before = run_episodes(env, fly, 200, seed=5, progress=False, params=_policy_tree(tmp_path / "before", env, fly))
-    after = run_episodes(env, fly, 200, seed=5, progress=False, params=_policy_tree(tmp_path / "run", env, fly))
+    before = run_episodes(env, resolve(str(tmp_path / "before"), env), 200, seed=5, progress=False)
+    after = run_episodes(env, resolve(str(tmp_path / "run"), env), 200, seed=5, progress=False)
     assert untrained and before["success"].mean() <= 0.1
     assert after["success"].mean() >= 0.8, (after["success"].mean(), history[-1])
 

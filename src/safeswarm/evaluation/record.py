@@ -13,12 +13,11 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from safeswarm.env.landing_env import LandingEnv
 from safeswarm.errors import SafeSwarmError
-from safeswarm.evaluation.runner import episode_keys
+from safeswarm.evaluation.runner import Frames, run_recorded
 from safeswarm.policies import Policy
 
 FIELDS = ("drone_pos", "status", "pad_pos", "ped_pos", "cyl", "box", "steps", "touchdown_error")
@@ -49,38 +48,24 @@ def recording_meta(sc, seed: int, meta: dict | None = None) -> dict:
             "pad_height": sc.pads.height, **(meta or {})}
 
 
+def recording_of(frames: Frames, steps: np.ndarray, sc, seed: int, meta: dict | None = None) -> Recording:
+    """The recording of the episodes whose frames (`run_recorded`'s) and lengths are given,
+    cut after the last of them ends."""
+    t = int(np.max(steps)) + 1
+    film = lambda x: np.swapaxes(np.asarray(x)[:t], 0, 1)  # noqa: E731 (time-major to episode-major)
+    return Recording(drone_pos=film(frames.drone_pos), status=film(frames.status), pad_pos=film(frames.pad_pos),
+                     ped_pos=film(frames.ped_pos), cyl=np.asarray(frames.cyl), box=np.asarray(frames.box),
+                     steps=np.asarray(steps), touchdown_error=np.asarray(frames.touchdown_error),
+                     meta=recording_meta(sc, seed, meta))
+
+
 def record(env: LandingEnv, policy: Policy, episodes: int, seed: int, meta: dict | None = None) -> Recording:
     """`episodes` episodes, in the worlds of `env` side by side (episodes <= env.n_worlds), on
     the evaluator's episode keys: recording episode i shows evaluation episode i of that seed."""
     if episodes > env.n_worlds:
         raise ValueError("record at most env.n_worlds episodes at once")
-    w = env.world
-    keys = episode_keys(seed, 0, env.n_worlds)
-    s, obs = env.reset_from(keys)
-    act_key = jax.random.fold_in(keys[0], 1)
-
-    @jax.jit
-    def step(s, obs, t):
-        action = policy(jax.random.fold_in(act_key, t), obs.local)
-        s, obs, _, done, _ = env.step_once(s, action)
-        return s, obs, done, (w.drone_pos(s), s.status, s.pad_pos, s.crowd.pos)
-
-    frames = [(w.drone_pos(s), s.status, s.pad_pos, s.crowd.pos)]
-    done = np.zeros(env.n_worlds, bool)
-    steps = np.full(env.n_worlds, env.scenario.max_steps)
-    for t in range(env.scenario.max_steps):
-        s, obs, d, frame = step(s, obs, t)
-        frames.append(frame)
-        d = np.asarray(d)
-        steps = np.where(d & ~done, t + 1, steps)
-        done |= d
-        if done[:episodes].all():
-            break
-    stack = lambda i: np.stack([np.asarray(f[i])[:episodes] for f in frames], axis=1)
-    info = recording_meta(env.scenario, seed, meta)
-    return Recording(drone_pos=stack(0), status=stack(1), pad_pos=stack(2), ped_pos=stack(3),
-                     cyl=np.asarray(s.layout.cyl)[:episodes], box=np.asarray(s.layout.box)[:episodes],
-                     steps=steps[:episodes], touchdown_error=np.asarray(s.touchdown_error)[:episodes], meta=info)
+    metrics, frames = run_recorded(env, policy, episodes, seed, keep=episodes, progress=False)
+    return recording_of(frames, metrics["steps"], env.scenario, seed, meta)
 
 
 def save_recording(rec: Recording, path: Path) -> None:

@@ -1,17 +1,23 @@
 """Policies: anything that maps local observations to velocity commands.
 
 A policy is a pure function ``act(key, obs) -> action`` over a batch: obs (B, N, obs_size),
-action (B, N, 3) in m/s. `resolve` builds one from its command-line name.
+action (B, N, 3) in m/s. `resolve` builds one from its command-line name, as a `Bound`: a
+program (what it computes, hashable and compared by value) and its parameters (arrays). The
+evaluator compiles the program with the parameters as arguments, so policies of one
+architecture — the shipped MAPPO and PPO actors, say — share one compiled evaluation program.
 """
 
 from __future__ import annotations
 
-from typing import Callable
+from dataclasses import dataclass
+from typing import Any, Callable
 
 import jax
+import jax.numpy as jnp
 from jax import Array
 
 from safeswarm.env.landing_env import LandingEnv
+from safeswarm.env.observation import ObsLayout
 from safeswarm.errors import SafeSwarmError
 from safeswarm.policies.apf import apf_action
 
@@ -19,15 +25,76 @@ Policy = Callable[[Array, Array], Array]
 NAMES = ("apf", "random", "hover")
 
 
-def resolve(name: str, env: LandingEnv) -> Policy:
+@dataclass(frozen=True, eq=False)
+class Bound:
+    """`program(params, key, obs)` as a policy `act(key, obs)`."""
+
+    program: Callable[[Any, Array, Array], Array]
+    params: Any = None
+
+    def __call__(self, key: Array, obs: Array) -> Array:
+        return self.program(self.params, key, obs)
+
+
+@dataclass(frozen=True)
+class Apf:
+    layout: ObsLayout
+    drone_radius: float
+    max_speed: float
+
+    def __call__(self, params, key, obs):
+        return apf_action(obs, self.layout, self.drone_radius, self.max_speed)
+
+
+@dataclass(frozen=True)
+class Uniform:
+    max_speed: float
+
+    def __call__(self, params, key, obs):
+        return jax.random.uniform(key, obs.shape[:-1] + (3,), minval=-self.max_speed, maxval=self.max_speed)
+
+
+@dataclass(frozen=True)
+class Hover:
+    def __call__(self, params, key, obs):
+        return 0.0 * obs[..., :3]
+
+
+@dataclass(frozen=True)
+class Either:
+    """One of several programs, chosen by a parameter: params = (index, each program's params).
+    Each step computes only the chosen program's action."""
+
+    programs: tuple
+
+    def __call__(self, params, key, obs):
+        index, each = params
+        branches = [lambda k, o, p=p, q=q: p(q, k, o) for p, q in zip(self.programs, each)]
+        return jax.lax.switch(index, branches, key, obs)
+
+
+def one_program(policies: list[Bound]) -> list[Bound]:
+    """The same policies, all flown by one program: each picks its own with a parameter, and
+    the others' parameters are placeholders of their shapes (another policy's of that program).
+    An evaluation of several kinds of policy on one environment then compiles once."""
+    programs = list(dict.fromkeys(p.program for p in policies))
+    if len(programs) <= 1:
+        return list(policies)
+    either = Either(tuple(programs))
+    filler = [next(p.params for p in policies if p.program == q) for q in programs]
+    return [Bound(either, (jnp.asarray(programs.index(p.program), jnp.int32),
+                           tuple(p.params if q == p.program else f for q, f in zip(programs, filler))))
+            for p in policies]
+
+
+def resolve(name: str, env: LandingEnv) -> Bound:
     sc = env.scenario
     if name == "apf":
-        return lambda key, obs: apf_action(obs, env.layout, sc.drones.radius, sc.max_speed)
+        return Bound(Apf(env.layout, sc.drones.radius, sc.max_speed))
     if name == "random":
-        return lambda key, obs: jax.random.uniform(key, obs.shape[:-1] + (3,), minval=-sc.max_speed,
-                                                   maxval=sc.max_speed)
+        return Bound(Uniform(sc.max_speed))
     if name == "hover":
-        return lambda key, obs: 0.0 * obs[..., :3]
+        return Bound(Hover())
     from pathlib import Path
 
     from safeswarm.policies.pretrained import PREFIX, policy_folder

@@ -8,6 +8,7 @@ refused with one line, not run on the wrong inputs.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import jax
@@ -44,24 +45,47 @@ def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
     if meta.get("actor_input") != ACTOR_INPUT:
         raise SafeSwarmError(f"--policy {folder}: its actor reads {meta.get('actor_input', 'an older input')!r}, "
                              f"this version feeds {ACTOR_INPUT!r}; retrain it")
-    like = {"actor": _actor(meta).init(jax.random.key(0), jnp.zeros((1, actor_input_size(env.obs_size)))),
-            "obs_stats": RunningStats.create(env.obs_size)}
+    # Shapes only: building the template's arrays would compile a few hundred tiny programs.
+    like = jax.eval_shape(lambda: {
+        "actor": _actor(meta).init(jax.random.key(0), jnp.zeros((1, actor_input_size(env.obs_size)))),
+        "obs_stats": RunningStats.create(env.obs_size)})
     tree, _ = checkpoint.load(folder, "policy", like)
     return tree, meta
 
 
-def actor_action(meta: dict, tree: dict, obs):
-    """The deterministic velocity of the policy `tree` ({"actor", "obs_stats"}) that `meta`
-    describes (hidden sizes, BarrierNet, speed limit, squash): a pure function, so the tree may
-    be a traced argument (a learner's changing parameters)."""
-    mean, _, _ = _actor(meta).apply(tree["actor"], actor_input(tree["obs_stats"], obs))
-    scale = float(meta["max_speed"])
-    return jnp.clip(mean, -scale, scale) if meta.get("squash", "tanh") == "clip" else scale * jnp.tanh(mean)
+@dataclass(frozen=True)
+class LearnedActor:
+    """What a trained actor of one architecture computes: its deterministic velocity, the mean
+    squashed to the speed limit. Whether the squash is tanh or a clip (rejax's PPO) is a
+    parameter, not part of the program, so actors of both kinds share a compiled program."""
+
+    hidden: tuple[int, ...]
+    barriernet: bool
+    max_speed: float
+
+    @classmethod
+    def of(cls, meta: dict) -> "LearnedActor":
+        return cls(tuple(meta["hidden"]), bool(meta["barriernet"]), float(meta["max_speed"]))
+
+    def __call__(self, params: dict, key, obs):
+        actor = Actor(self.hidden, extra=N_GAINS if self.barriernet else 0)
+        mean, _, _ = actor.apply(params["actor"], actor_input(params["obs_stats"], obs))
+        scale = self.max_speed
+        return jnp.where(params["clip"], jnp.clip(mean, -scale, scale), scale * jnp.tanh(mean))
+
+
+def learned_policy(meta: dict, tree: dict):
+    """The policy `tree` ({"actor", "obs_stats"}) that `meta` describes (hidden sizes,
+    BarrierNet, speed limit, squash), as a program and its parameters: the tree may change
+    (a learner's) without recompiling what flies it."""
+    from safeswarm.policies import Bound
+
+    return Bound(LearnedActor.of(meta), {**tree, "clip": jnp.asarray(meta.get("squash", "tanh") == "clip")})
 
 
 def load_policy(folder: str | Path, env: LandingEnv):
     tree, meta = read_policy(folder, env)
-    return lambda key, obs: actor_action(meta, tree, obs)
+    return learned_policy(meta, tree)
 
 
 def numpy_policy(folder: str | Path, env: LandingEnv):

@@ -103,18 +103,29 @@ def _method_env(method: Method, name: str, worlds: int):
     return LandingEnv(sc, worlds, SafetyConfig() if method.safety == "cbf" else None)
 
 
-def _row_task(method: Method, name: str, policy: str, plan: Plan, progress: bool = False) -> tuple[dict, dict]:
-    """`policy` flown as `method` on `plan.episodes` of `name`: the summary and the per-episode metrics."""
-    from safeswarm.evaluation.runner import run_episodes, worlds_per_device
+def _rows_task(name: str, members: tuple[tuple[Method, str], ...], plan: Plan, keep: int = 0,
+               progress: bool = False) -> list[tuple[dict, dict, object]]:
+    """Each (method, policy) of `members` flown on `plan.episodes` of `name`: its summary, its
+    per-episode metrics and, with `keep`, the recording of its first `keep` episodes (else None).
+
+    The members share one speed limit and safety setting, hence one environment, and are flown
+    by one compiled program (`policies.one_program`): on a first run, compiling is most of the
+    time a row takes."""
+    from safeswarm.evaluation.record import recording_of
+    from safeswarm.evaluation.runner import run_recorded, worlds_per_device
     from safeswarm.evaluation.summary import summarize
-    from safeswarm.policies import resolve
+    from safeswarm.policies import one_program, resolve
     from safeswarm.runtime import release_compiled_programs_if_crowded
 
     release_compiled_programs_if_crowded()
-    env = _method_env(method, name, worlds_per_device(min(plan.batch, plan.episodes), plan.devices))
-    metrics = run_episodes(env, resolve(policy, env), plan.episodes, plan.seed, progress=progress,
-                           devices=plan.devices)
-    return summarize(metrics, plan.seed), metrics
+    env = _method_env(members[0][0], name, worlds_per_device(min(plan.batch, plan.episodes), plan.devices))
+    out = []
+    for (_, policy), act in zip(members, one_program([resolve(policy, env) for _, policy in members])):
+        metrics, frames = run_recorded(env, act, plan.episodes, plan.seed, keep, progress, plan.devices)
+        rec = None if frames is None else recording_of(frames, metrics["steps"][:keep], env.scenario, plan.seed,
+                                                       {"policy": policy})
+        out.append((summarize(metrics, plan.seed), metrics, rec))
+    return out
 
 
 def _pybullet_task(name: str, policy: str, plan: Plan, episodes: int, workers: int, progress: bool = False) -> dict:
@@ -130,22 +141,15 @@ def _pybullet_task(name: str, policy: str, plan: Plan, episodes: int, workers: i
                                   progress=progress), plan.seed)
 
 
-def _figure_task(method: Method, name: str, policy: str, plan: Plan, img: str, animate: bool
-                 ) -> list[tuple[str, str]]:
-    """Evaluation episode 0 of `name` under `method`, recorded: its 3D trajectory plot and, with
+def _figure_task(label: str, name: str, rec, img: str, animate: bool) -> list[tuple[str, str]]:
+    """The recording of a row's evaluation episode 0 drawn: its 3D trajectory plot and, with
     `animate`, its top-down animation (captions and paths)."""
-    from safeswarm.evaluation.record import record
-    from safeswarm.policies import resolve
     from safeswarm.report.trajectories import animate_top_down, plot_3d
-    from safeswarm.runtime import release_compiled_programs_if_crowded
 
-    release_compiled_programs_if_crowded()
-    env = _method_env(method, name, 1)
-    rec = record(env, resolve(policy, env), 1, plan.seed, meta={"policy": policy})
-    out = [(f"{name}: 3D trajectories of evaluation episode 0, {method.label}",
+    out = [(f"{name}: 3D trajectories of evaluation episode 0, {label}",
             str(plot_3d(rec, 0, Path(img) / f"trajectory-{name}.png")))]
     if animate:
-        out.append((f"{name}: top-down animation of the same episode, {method.label}",
+        out.append((f"{name}: top-down animation of the same episode, {label}",
                     str(animate_top_down(rec, 0, Path(img) / f"landing-{name}.gif"))))
     return out
 
@@ -215,24 +219,25 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
               ) -> tuple[list[Row], list[dict], list[tuple[str, Path]]]:
     """Every method on every scenario it is for (the rows), SafeSwarm's shipped policy in both
     engines on the first `pybullet_episodes` of `static` and `moving` (the engines), and with
-    `out` the figures in `out/img`: training curves, a 3D trajectory per scenario, one animation.
+    `out` the figures in `out/img`: training curves, a 3D trajectory per scenario, one animation,
+    each of the episode 0 that SafeSwarm's row (or the best row) flew.
 
-    `jobs` > 1 spreads the tasks over that many worker processes: XLA compiles a program on one
-    core, and this suite is mostly compiling on a first run, so two processes use both cores
-    where one process with two devices would leave one idle. Every episode depends only on its
-    key and every process compiles the same programs, so the results are the same for any
-    `jobs`. (Not quite for any `devices`: a device's share of the batch changes the compiled
-    program's shapes, hence its float rounding, which a closed-loop flight can grow.)"""
-    from concurrent.futures import as_completed
+    Rows of one scenario, safety setting and speed limit run as one task: one environment, and
+    one compiled program for all the learned policies among them. `jobs` > 1 spreads the tasks
+    over that many worker processes: XLA compiles a program on one core, and this suite is
+    mostly compiling on a first run, so two processes use both cores where one process with two
+    devices would leave one idle. Every episode depends only on its key and every process
+    compiles the same programs, so the results are the same for any `jobs`. (Not quite for any
+    `devices`: a device's share of the batch changes the compiled program's shapes, hence its
+    float rounding, which a closed-loop flight can grow.)"""
+    from concurrent.futures import FIRST_COMPLETED, wait
 
     from tqdm import tqdm
 
     from safeswarm.evaluation.summary import summarize
 
     slots: list[Row] = []
-    flown: set[int] = set()  # the slots whose policy exists
-    tasks: list[tuple[float, str, tuple]] = []  # (estimated cost, label, (kind, argument)): longest first
-    cost = {"static": 1.0, "moving": 1.0, "crowd": 2.0}
+    groups: dict[tuple, list[int]] = {}  # (scenario, safety, speed limit) -> the slots flown there
     for name in scenarios:
         for m in methods:
             if name not in m.scenarios:
@@ -240,72 +245,86 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
             policy = plan.policy(m.policy.format(scenario=name))
             slots.append(Row(m, name, note=policy if _available(policy) else f"not shipped ({policy})"))
             if _available(policy):
-                flown.add(len(slots) - 1)
-                tasks.append((cost.get(name, 1.0) * (2.0 if m.safety == "cbf" else 1.0), f"{name} {m.label}",
-                              ("row", len(slots) - 1)))
+                groups.setdefault((name, m.safety, m.max_speed), []).append(len(slots) - 1)
+    cost = {"static": 1.0, "moving": 1.0, "crowd": 2.0}
+    tasks: list[tuple[float, str, tuple]] = []  # (estimated cost, label, (kind, argument)): longest first
+    for key, members in groups.items():
+        name, safety = key[0], key[1]
+        tasks.append((cost.get(name, 1.0) * (2.0 if safety == "cbf" else 1.0) * (0.5 + 0.5 * len(members)),
+                      f"{name}: " + ", ".join(slots[i].method.label for i in members), ("rows", key)))
     engine_policy = ({n: plan.policy(f"pretrained:{n}") for n in ENGINE_SCENARIOS if n in scenarios}
                      if pybullet_episodes > 0 else {})
     in_pool = workers <= 1  # Ray workers are started from this process, not from a worker's
     for name, policy in engine_policy.items():
         if _available(policy) and in_pool:
-            tasks.append((3.0, f"{name} SafeSwarm in PyBullet", ("pybullet", name)))
-    showcase = {}
-    animated = _animated(scenarios)
+            tasks.append((1.0, f"{name} SafeSwarm in PyBullet", ("pybullet", name)))
     img = None if out is None else out / "img"
     if img is not None:
         img.mkdir(parents=True, exist_ok=True)
-        for name in scenarios:  # SafeSwarm where shipped; otherwise the best row, known after the rows
-            ours = next((slots[i] for i in sorted(flown)
-                         if slots[i].scenario == name and slots[i].method.key == "safeswarm"), None)
-            if ours is not None:
-                showcase[name] = ours
-                tasks.append((3.0 if animate and name == animated else 1.5, f"recording {name}", ("figure", name)))
+    animated = _animated(scenarios)
+    ours = {slots[i].scenario: i for members in groups.values() for i in members
+            if slots[i].method.key == "safeswarm"}  # the rows the figures show, where shipped
 
     def call(kind, arg):
-        if kind == "row":
-            r = slots[arg]
-            return _row_task, (r.method, r.scenario, r.note, plan, jobs <= 1 and progress)
+        if kind == "rows":
+            members = tuple((slots[i].method, slots[i].note) for i in groups[arg])
+            return _rows_task, (arg[0], members, plan, 0 if img is None else 1, jobs <= 1 and progress)
         if kind == "pybullet":
             return _pybullet_task, (arg, engine_policy[arg], plan, pybullet_episodes, 1, jobs <= 1 and progress)
-        r = showcase[arg]
-        return _figure_task, (r.method, arg, r.note, plan, str(img), animate and arg == animated)
+        name, i = arg
+        return _figure_task, (slots[i].method.label, name, flown[i][2], str(img), animate and name == animated)
 
     results: dict[tuple, object] = {}
+    flown: dict[int, tuple] = {}  # slot -> (summary, per-episode metrics, recording or None)
     tasks.sort(key=lambda t: -t[0])
     with _executor(jobs, plan.devices) as pool, \
             tqdm(total=len(tasks), unit="task", disable=not progress or jobs <= 1, desc="reproduce") as bar:
-        futures = {}
-        for _, label, what in tasks:
+        pending = {}
+
+        def submit(label, what):
             if progress and jobs <= 1:
                 print(f"  {label} ...", flush=True)
             fn, args = call(*what)
-            futures[pool.submit(_timed, fn, *args)] = (label, what)
+            pending[pool.submit(_timed, fn, *args)] = (label, what)
+
+        def figure(name, i):
+            bar.total += 1
+            bar.refresh()
+            submit(f"drawing {name}", ("figure", (name, i)))
+
+        for _, label, what in tasks:
+            submit(label, what)
+        rows_left = len(groups)
         try:
-            for f in as_completed(futures):
-                label, what = futures[f]
-                seconds, results[what] = f.result()
-                bar.update(1)
-                if progress and jobs > 1:
-                    bar.write(f"  done: {label} ({seconds:.0f} s)")
+            while pending:
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    label, what = pending.pop(f)
+                    seconds, results[what] = f.result()
+                    bar.update(1)
+                    if progress and jobs > 1:
+                        bar.write(f"  done: {label} ({seconds:.0f} s)")
+                    if what[0] != "rows":
+                        continue
+                    for i, flight in zip(groups[what[1]], results[what]):
+                        flown[i] = flight
+                        slots[i].summary = flight[0]
+                    rows_left -= 1
+                    if img is None:
+                        continue
+                    for i in groups[what[1]]:
+                        if ours.get(slots[i].scenario) == i:
+                            figure(slots[i].scenario, i)
+                    if rows_left == 0:  # scenarios without SafeSwarm: their figures show the best row
+                        for name in scenarios:
+                            best = None if name in ours else _showcase(slots, name)
+                            if best is not None:
+                                figure(name, slots.index(best))
         except BaseException:  # a failed task (or Ctrl-C): the queued ones are not started
-            for f in futures:
+            for f in pending:
                 f.cancel()
             raise
-        rows = []
-        for i, r in enumerate(slots):
-            if ("row", i) in results:
-                r.summary = results[("row", i)][0]
-            rows.append(r)
-        late = []  # scenarios without SafeSwarm: their figures show the best row, now known
-        if img is not None:
-            for name in scenarios:
-                best = None if name in showcase else _showcase(rows, name)
-                if best is not None:
-                    showcase[name] = best
-                    late.append(name)
-        for name in late:
-            fn, args = call("figure", name)
-            results[("figure", name)] = pool.submit(fn, *args).result()
+    rows = slots
     _mark_significance(rows)
 
     engines: list[dict] = []
@@ -314,12 +333,12 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
             engines.append({"scenario": name, "engine": "–", "policy": policy, "summary": None,
                             "note": f"not shipped ({policy})"})
             continue
-        ours = next((i for i, r in enumerate(slots) if r.scenario == name and r.method.key == "safeswarm"), None)
-        if ours is not None and ("row", ours) in results and pybullet_episodes <= plan.episodes:
+        if name in ours and pybullet_episodes <= plan.episodes:
             # The first episodes of the row already flown are those episodes: each depends on its key only.
-            fast = summarize({k: v[:pybullet_episodes] for k, v in results[("row", ours)][1].items()}, plan.seed)
+            fast = summarize({k: v[:pybullet_episodes] for k, v in flown[ours[name]][1].items()}, plan.seed)
         else:
-            fast = _row_task(METHODS[0], name, policy, replace(plan, episodes=pybullet_episodes), progress)[0]
+            fast = _rows_task(name, ((METHODS[0], policy),), replace(plan, episodes=pybullet_episodes),
+                              progress=progress)[0][0]
         if ("pybullet", name) in results:
             bullet = results[("pybullet", name)]
         else:  # over Ray, from this process
@@ -336,7 +355,8 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
     if img is not None:
         images = _training_figures(img, rows)
         for name in scenarios:
-            images += [(caption, Path(path)) for caption, path in results.get(("figure", name), [])]
+            figs = [v for (kind, arg), v in results.items() if kind == "figure" and arg[0] == name]
+            images += [(caption, Path(path)) for caption, path in (figs[0] if figs else [])]
     return rows, engines, images
 
 
@@ -525,26 +545,6 @@ def _training_figures(img: Path, rows: list[Row]) -> list[tuple[str, Path]]:
                 path = training_figure(run, img / f"training-{r.scenario}.png")
                 images.append((f"Training of the {r.scenario} policy ({r.note}): agent reward, value loss, "
                                f"episode success and collision rate", path))
-    return images
-
-
-def figures(out: Path, rows: list[Row], seed: int, animate: bool = True, progress: bool = True
-            ) -> list[tuple[str, Path]]:
-    """The figures of rows already evaluated: training curves of the shipped SafeSwarm
-    policies, a 3D trajectory per scenario, and a top-down animation of `crowd` (or the first
-    scenario) — each from evaluation episode 0 of the row `_showcase` picks."""
-    img = out / "img"
-    images = _training_figures(img, rows)
-    scenarios = list(dict.fromkeys(r.scenario for r in rows))
-    animated = _animated(scenarios)
-    for name in scenarios:
-        r = _showcase(rows, name)
-        if r is None:
-            continue
-        if progress:
-            print(f"  recording {name}: {r.method.label}", flush=True)
-        images += [(caption, Path(path)) for caption, path in
-                   _figure_task(r.method, name, r.note, Plan(1, seed, 1), str(img), animate and name == animated)]
     return images
 
 

@@ -151,22 +151,15 @@ def _evaluator(sc: Scenario, safety: SafetyConfig | None, algo, ts, episodes: in
     """ts → the evaluator's summary of `episodes` deterministic episodes of the training scenario."""
     from safeswarm.evaluation.runner import run_episodes
     from safeswarm.evaluation.summary import summarize
-
-    from safeswarm.policies.learned import actor_action
+    from safeswarm.policies.learned import learned_policy
 
     env = LandingEnv(sc, episodes, safety)
     _, hidden, squash = to_policy_tree(algo, ts, env.obs_size)  # the shapes, fixed for the run
     meta = {"hidden": hidden, "barriernet": False, "max_speed": sc.max_speed, "squash": squash}
 
-    class Fly:  # one object for the whole run: the episodes compile once
-        def __call__(self, params, key, obs):
-            return actor_action(meta, params, obs)
-
-    fly = Fly()
-
-    def metrics(ts):
+    def metrics(ts):  # the parameters are arguments of the episodes' program: it compiles once
         tree, _, _ = to_policy_tree(algo, ts, env.obs_size)
-        return summarize(run_episodes(env, fly, episodes, seed, progress=False, params=tree))
+        return summarize(run_episodes(env, learned_policy(meta, tree), episodes, seed, progress=False))
     return metrics
 
 

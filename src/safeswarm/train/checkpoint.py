@@ -34,6 +34,14 @@ def _flatten(tree) -> dict[str, np.ndarray]:
             for path, leaf in leaves}
 
 
+def _shapes(tree) -> dict[str, tuple]:
+    """Each leaf's shape as `_flatten` stores it, from arrays or shape structures alike."""
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return {jax.tree_util.keystr(path): tuple(jax.eval_shape(jax.random.key_data, leaf).shape if _is_key(leaf)
+                                              else np.shape(leaf))
+            for path, leaf in leaves}
+
+
 def fingerprint(arrays: dict[str, np.ndarray]) -> str:
     text = ";".join(f"{k}:{v.dtype}:{v.shape}" for k, v in sorted(arrays.items()))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -76,7 +84,8 @@ def read_meta(folder: Path, name: str) -> dict:
 
 
 def load(folder: Path, name: str, like):
-    """The tree saved as `name`, with the structure (and dtypes) of `like`."""
+    """The tree saved as `name`, with the structure (and dtypes) of `like`: arrays, or only
+    their shapes (`jax.eval_shape`'s, which builds no arrays and so compiles nothing)."""
     meta = read_meta(folder, name)
     path = folder / str(meta.get("arrays", f"{name}.npz"))
     try:
@@ -88,12 +97,11 @@ def load(folder: Path, name: str, like):
         raise SafeSwarmError(f"{path}: corrupt checkpoint ({e})") from None
     if fingerprint(arrays) != meta["fingerprint"]:
         raise SafeSwarmError(f"{path}: arrays do not match their description (corrupt or mixed files)")
-    expected = _flatten(like)
-    for k, v in expected.items():
+    for k, shape in _shapes(like).items():
         if k not in arrays:
             raise SafeSwarmError(f"{path}: has no {k}: made for another configuration or scenario")
-        if arrays[k].shape != v.shape:
-            raise SafeSwarmError(f"{path}: {k} has shape {arrays[k].shape}, this run needs {v.shape} "
+        if arrays[k].shape != shape:
+            raise SafeSwarmError(f"{path}: {k} has shape {arrays[k].shape}, this run needs {shape} "
                                  "(another scenario or network size?)")
     leaves, treedef = jax.tree_util.tree_flatten_with_path(like)
     out = []
