@@ -61,9 +61,8 @@ def recording_of(frames: Frames, steps: np.ndarray, sc, seed: int, meta: dict | 
 
 def record(env: LandingEnv, policy: Policy, episodes: int, seed: int, meta: dict | None = None) -> Recording:
     """`episodes` episodes, in the worlds of `env` side by side (episodes <= env.n_worlds), on
-    the evaluator's episode keys: recording episode i shows evaluation episode i of that seed."""
-    if episodes > env.n_worlds:
-        raise ValueError("record at most env.n_worlds episodes at once")
+    the evaluator's episode keys: recording episode i shows evaluation episode i of that seed
+    (more episodes than worlds: ValueError, from `run_recorded`)."""
     metrics, frames = run_recorded(env, policy, episodes, seed, keep=episodes, progress=False)
     return recording_of(frames, metrics["steps"], env.scenario, seed, meta)
 

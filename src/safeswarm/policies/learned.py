@@ -25,10 +25,6 @@ from safeswarm.train.normalize import RunningStats
 SQUASH = ("tanh", "clip")
 
 
-def _actor(meta: dict) -> Actor:
-    return Actor(tuple(meta["hidden"]), extra=N_GAINS if meta["barriernet"] else 0)
-
-
 def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
     """The actor parameters and observation normaliser of a policy folder, and its metadata,
     checked against the environment it is for."""
@@ -47,7 +43,7 @@ def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
                              f"this version feeds {ACTOR_INPUT!r}; retrain it")
     # Shapes only: building the template's arrays would compile a few hundred tiny programs.
     like = jax.eval_shape(lambda: {
-        "actor": _actor(meta).init(jax.random.key(0), jnp.zeros((1, actor_input_size(env.obs_size)))),
+        "actor": LearnedActor.of(meta).network().init(jax.random.key(0), jnp.zeros((1, actor_input_size(env.obs_size)))),
         "obs_stats": RunningStats.create(env.obs_size)})
     tree, _ = checkpoint.load(folder, "policy", like)
     return tree, meta
@@ -67,9 +63,11 @@ class LearnedActor:
     def of(cls, meta: dict) -> "LearnedActor":
         return cls(tuple(meta["hidden"]), bool(meta["barriernet"]), float(meta["max_speed"]))
 
+    def network(self) -> Actor:
+        return Actor(self.hidden, extra=N_GAINS if self.barriernet else 0)
+
     def __call__(self, params: dict, key, obs):
-        actor = Actor(self.hidden, extra=N_GAINS if self.barriernet else 0)
-        mean, _, _ = actor.apply(params["actor"], actor_input(params["obs_stats"], obs))
+        mean, _, _ = self.network().apply(params["actor"], actor_input(params["obs_stats"], obs))
         scale = self.max_speed
         return jnp.where(params["clip"], jnp.clip(mean, -scale, scale), scale * jnp.tanh(mean))
 

@@ -271,11 +271,12 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
             return _rows_task, (arg[0], members, plan, 0 if img is None else 1, jobs <= 1 and progress)
         if kind == "pybullet":
             return _pybullet_task, (arg, engine_policy[arg], plan, pybullet_episodes, 1, jobs <= 1 and progress)
-        name, i = arg
-        return _figure_task, (slots[i].method.label, name, flown[i][2], str(img), animate and name == animated)
+        i = shown[arg]
+        return _figure_task, (slots[i].method.label, arg, flown[i][2], str(img), animate and arg == animated)
 
     results: dict[tuple, object] = {}
     flown: dict[int, tuple] = {}  # slot -> (summary, per-episode metrics, recording or None)
+    shown: dict[str, int] = {}  # scenario -> the slot whose recording its figures draw
     tasks.sort(key=lambda t: -t[0])
     with _executor(jobs, plan.devices) as pool, \
             tqdm(total=len(tasks), unit="task", disable=not progress or jobs <= 1, desc="reproduce") as bar:
@@ -288,9 +289,10 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
             pending[pool.submit(_timed, fn, *args)] = (label, what)
 
         def figure(name, i):
+            shown[name] = i
             bar.total += 1
             bar.refresh()
-            submit(f"drawing {name}", ("figure", (name, i)))
+            submit(f"drawing {name}", ("figure", name))
 
         for _, label, what in tasks:
             submit(label, what)
@@ -355,8 +357,7 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
     if img is not None:
         images = _training_figures(img, rows)
         for name in scenarios:
-            figs = [v for (kind, arg), v in results.items() if kind == "figure" and arg[0] == name]
-            images += [(caption, Path(path)) for caption, path in (figs[0] if figs else [])]
+            images += [(caption, Path(path)) for caption, path in results.get(("figure", name), [])]
     return rows, engines, images
 
 
