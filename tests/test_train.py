@@ -206,3 +206,48 @@ def test_a_refused_start_policy_leaves_no_run_folder(tmp_path):
     with pytest.raises(SafeSwarmError, match="hidden"):
         train(load("single"), cfg, None, tmp_path / "run", progress=False)
     assert not (tmp_path / "run").exists()
+
+
+def test_a_pad_frame_policy_flies_a_moving_pad_as_a_static_one_and_as_the_learner_did(tmp_path):
+    """`action_frame: pad`: the actor reads its own velocity relative to its pad's and its output
+    is added to the pad's velocity. So an actor that never saw a pad move (its pad-velocity
+    inputs ignored, as a policy learned on static pads starts a run on moving ones), given a
+    drone and its pad both moving by the same velocity, sends the command it sends for the
+    static pad plus that velocity. The evaluator (JAX and numpy) sends what the learner's
+    rollouts sent, and a world-frame policy with the same arrays ignores the pad's motion."""
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.env.observation import ObsLayout
+    from safeswarm.policies.learned import load_policy, numpy_policy
+    from safeswarm.train.mappo import MAPPO
+    from safeswarm.train.run import save_policy
+
+    sc = load("moving")
+    env = LandingEnv(sc, 16, None, final_obs=True)
+    cfg = replace(TINY, action_frame="pad")
+    algo = MAPPO(env, cfg)
+    learner = algo.init(jax.random.key(3)).learner
+    # A large first layer, blind to the pad's velocity: a fresh actor's outputs are ~0.01 m/s.
+    actor = jax.tree.map(lambda x: 40 * x, learner.params.actor)
+    actor["params"]["MLP_0"]["Dense_0"]["kernel"] = actor["params"]["MLP_0"]["Dense_0"]["kernel"].at[ObsLayout.pad_vel].set(0.0)
+    learner = learner.replace(params=learner.params.replace(actor=actor))
+    save_policy(tmp_path / "pad", algo, learner, sc, cfg)
+    save_policy(tmp_path / "world", algo, learner, sc, replace(cfg, action_frame="world"))
+    pad, world = load_policy(tmp_path / "pad", env), load_policy(tmp_path / "world", env)
+    act = lambda p, x: np.asarray(p(jax.random.key(0), x))
+
+    _, obs = env.reset(jax.random.key(4))
+    still = obs.local.at[..., ObsLayout.pad_vel].set(0.0)  # the same scene with the pads at rest
+    shift = jnp.array([0.2, -0.15, 0.0])
+    moving = still.at[..., ObsLayout.vel].add(shift).at[..., ObsLayout.pad_vel].set(shift)
+    a_still = act(pad, still)
+    assert 0.1 < np.abs(a_still).max() < sc.max_speed - 0.25  # not at the limit, where the clip would act
+    np.testing.assert_allclose(act(pad, moving), a_still + np.asarray(shift), atol=1e-5)
+    assert np.abs(act(world, moving) - a_still).max() > 0.05  # the world frame reads the drone's own speed
+
+    local = obs.local
+    assert np.abs(np.asarray(local[..., ObsLayout.pad_vel])).max() > 0.05  # the pads move
+    _, learner_action, _, _, _ = algo.act(learner.params, learner.obs_stats, local, None)
+    np.testing.assert_allclose(act(pad, local), learner_action, atol=1e-6)
+    np.testing.assert_allclose(numpy_policy(tmp_path / "pad", env)(np.asarray(local[0]))[0], act(pad, local)[0], atol=1e-5)
+    with pytest.raises(SafeSwarmError, match="action_frame"):
+        replace(TINY, action_frame="body").validate()

@@ -274,8 +274,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     sc, safety = train_variant(load(args.scenario), args.algo, args.safety)
     check_feasible(sc)
     cfg = TrainConfig(algo=args.algo, seed=args.seed)
-    overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "checkpoint_every", "devices",
-                                               "init_actor") if getattr(args, k) is not None}
+    overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "epochs", "minibatches",
+                                               "action_frame", "checkpoint_every", "devices", "init_actor") if getattr(args, k) is not None}
     if args.init_actor:
         from safeswarm.policies.pretrained import policy_folder
 
@@ -455,6 +455,11 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--rollout", type=_positive_int, help="steps per world per update (default: 16)")
     tr.add_argument("--updates", type=_positive_int, help="updates (default: 200)")
     tr.add_argument("--lr", type=float, help="learning rate (default: 1e-3)")
+    tr.add_argument("--action-frame", choices=["pad", "world"],
+                    help="pad: the policy's velocity is relative to its pad's, so it keeps up with moving pads; "
+                         "world: the velocity itself; the same on static pads (default: pad)")
+    tr.add_argument("--epochs", type=_positive_int, help="PPO passes over each rollout (default: 4)")
+    tr.add_argument("--minibatches", type=_positive_int, help="minibatches per pass (default: 4)")
     tr.add_argument("--checkpoint-every", type=_positive_int, help="updates between checkpoints (default: 10)")
     tr.add_argument("--devices", type=_positive_int,
                     help="XLA host devices sharing the worlds, data parallel (default: 1; 2 on a 2-core CPU "

@@ -1,8 +1,8 @@
 """One drone's landing as a gymnax environment, for single-agent learners (rejax's PPO and TD3).
 
 The scenario must have one drone. Its observation is what our actor reads before normalising:
-the local observation and the close-up view of the pad (`train.networks.actor_input` without
-the normaliser), so a policy learned here converts exactly into our policy format and flies
+the local observation (in the pad's frame by default, `train.networks.in_frame`) and the
+close-up view of the pad (`train.networks.actor_input` without the normaliser), so a policy learned here converts exactly into our policy format and flies
 every scenario with the same observation layout, one copy per drone. The safety filter, if
 given, sits in the environment between the learner's action and the drone, as in MAPPO.
 """
@@ -22,7 +22,7 @@ from safeswarm.env.observation import ObsLayout
 from safeswarm.errors import SafeSwarmError
 from safeswarm.safety.barriers import SafetyConfig
 from safeswarm.scenario.spec import Scenario
-from safeswarm.train.networks import FINE
+from safeswarm.train.networks import FINE, in_frame, velocity_command
 
 
 @struct.dataclass
@@ -34,16 +34,18 @@ class Params(environment.EnvParams):
 class State(environment.EnvState):
     world: Any = None
     time: int = 0
+    local: Any = None  # the drone's last local observation (its pad's velocity for the action frame)
 
 
 class SingleDroneLanding(environment.Environment):
-    def __init__(self, scenario: Scenario, safety: SafetyConfig | None):
+    def __init__(self, scenario: Scenario, safety: SafetyConfig | None, pad_frame: bool = True):
         if scenario.n_drones != 1:
             raise SafeSwarmError(f"scenario {scenario.name}: single-agent learners fly one drone "
                                  f"(it has {scenario.n_drones}); use a one-drone scenario such as 'obstacles'")
         super().__init__()
         self.env = LandingEnv(scenario, 1, safety)
         self.scenario = scenario
+        self.pad_frame = pad_frame
 
     @property
     def default_params(self) -> Params:
@@ -54,18 +56,20 @@ class SingleDroneLanding(environment.Environment):
         return f"SafeSwarm-{self.scenario.name}"
 
     def _obs(self, obs) -> jax.Array:
-        local = obs.local[0, 0]
+        local = in_frame(jnp, obs.local[0, 0], self.pad_frame)
         return jnp.concatenate([local, jnp.tanh(local[ObsLayout.pad] / FINE)])
 
     def reset_env(self, key, params):
         s, obs = self.env.reset(key)
-        return self._obs(obs), State(world=s, time=0)
+        return self._obs(obs), State(world=s, time=0, local=obs.local[0, 0])
 
     def step_env(self, key, state: State, action, params):
-        s, obs, reward, done, info = self.env.step_once(state.world, action.reshape(1, 1, 3))
+        # The learner's action is relative to the pad (with pad_frame), as MAPPO's actor's is.
+        command = velocity_command(jnp, action, state.local, self.pad_frame, self.scenario.max_speed)
+        s, obs, reward, done, info = self.env.step_once(state.world, command.reshape(1, 1, 3))
         landed = info.agent_landed[0, 0]
         crashed = info.agent_done[0, 0] & ~landed
-        return (self._obs(obs), State(world=s, time=state.time + 1), reward[0, 0], done[0],
+        return (self._obs(obs), State(world=s, time=state.time + 1, local=obs.local[0, 0]), reward[0, 0], done[0],
                 {"landed": landed, "crashed": crashed})
 
     def is_terminal(self, state: State, params) -> jax.Array:

@@ -1,7 +1,8 @@
 """A trained policy from its run folder (`policy.json` and the arrays it names), as a plain function.
 
 Deterministic: the actor's mean velocity, squashed to the speed limit (tanh; a policy whose
-metadata says `squash: clip` — rejax's PPO — is clipped to it instead). The file is checked
+metadata says `squash: clip` — rejax's PPO — is clipped to it instead), relative to the drone's
+pad where its metadata says `action_frame: pad` (policies from before it have none: world). The file is checked
 against the environment it is asked to fly: a policy trained for another observation layout is
 refused with one line, not run on the wrong inputs.
 """
@@ -17,12 +18,17 @@ import jax.numpy as jnp
 from safeswarm.env.landing_env import LandingEnv
 from safeswarm.errors import SafeSwarmError
 from safeswarm.train import checkpoint
+from safeswarm.train.config import ACTION_FRAMES
 from safeswarm.train.mappo import N_GAINS
-from safeswarm.train.networks import ACTOR_INPUT, Actor, actor_input, actor_input_size
+from safeswarm.train.networks import ACTOR_INPUT, Actor, actor_input, actor_input_size, in_frame, velocity_command
 from safeswarm.train.normalize import RunningStats
 
 
 SQUASH = ("tanh", "clip")
+
+
+def pad_frame(meta: dict) -> bool:
+    return meta.get("action_frame", "world") == "pad"
 
 
 def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
@@ -38,6 +44,8 @@ def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
                              f"scenario {env.scenario.name} gives {env.obs_size}")
     if meta.get("squash", "tanh") not in SQUASH:
         raise SafeSwarmError(f"--policy {folder}: unknown output squash {meta.get('squash')!r}")
+    if meta.get("action_frame", "world") not in ACTION_FRAMES:
+        raise SafeSwarmError(f"--policy {folder}: unknown action frame {meta.get('action_frame')!r}")
     if meta.get("actor_input") != ACTOR_INPUT:
         raise SafeSwarmError(f"--policy {folder}: its actor reads {meta.get('actor_input', 'an older input')!r}, "
                              f"this version feeds {ACTOR_INPUT!r}; retrain it")
@@ -52,8 +60,9 @@ def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
 @dataclass(frozen=True)
 class LearnedActor:
     """What a trained actor of one architecture computes: its deterministic velocity, the mean
-    squashed to the speed limit. Whether the squash is tanh or a clip (rejax's PPO) is a
-    parameter, not part of the program, so actors of both kinds share a compiled program."""
+    squashed to the speed limit. Whether the squash is tanh or a clip (rejax's PPO), and the
+    action's frame, are parameters, not part of the program, so actors of every kind share a
+    compiled program."""
 
     hidden: tuple[int, ...]
     barriernet: bool
@@ -67,18 +76,21 @@ class LearnedActor:
         return Actor(self.hidden, extra=N_GAINS if self.barriernet else 0)
 
     def __call__(self, params: dict, key, obs):
-        mean, _, _ = self.network().apply(params["actor"], actor_input(params["obs_stats"], obs))
+        x = in_frame(jnp, obs, params["pad_frame"])
+        mean, _, _ = self.network().apply(params["actor"], actor_input(params["obs_stats"], x))
         scale = self.max_speed
-        return jnp.where(params["clip"], jnp.clip(mean, -scale, scale), scale * jnp.tanh(mean))
+        v = jnp.where(params["clip"], jnp.clip(mean, -scale, scale), scale * jnp.tanh(mean))
+        return velocity_command(jnp, v, obs, params["pad_frame"], scale)
 
 
 def learned_policy(meta: dict, tree: dict):
     """The policy `tree` ({"actor", "obs_stats"}) that `meta` describes (hidden sizes,
-    BarrierNet, speed limit, squash), as a program and its parameters: the tree may change
-    (a learner's) without recompiling what flies it."""
+    BarrierNet, speed limit, squash, action frame), as a program and its parameters: the tree
+    may change (a learner's) without recompiling what flies it."""
     from safeswarm.policies import Bound
 
-    return Bound(LearnedActor.of(meta), {**tree, "clip": jnp.asarray(meta.get("squash", "tanh") == "clip")})
+    return Bound(LearnedActor.of(meta), {**tree, "clip": jnp.asarray(meta.get("squash", "tanh") == "clip"),
+                                         "pad_frame": jnp.asarray(pad_frame(meta))})
 
 
 def load_policy(folder: str | Path, env: LandingEnv):
@@ -103,15 +115,17 @@ def numpy_policy(folder: str | Path, env: LandingEnv):
     scale = float(meta["max_speed"])
     gains = bool(meta["barriernet"])
     clip = meta.get("squash", "tanh") == "clip"
+    frame = pad_frame(meta)
 
     def act(obs):
         obs = np.asarray(obs, np.float64)
-        x = np.concatenate([np.clip((obs - mean) / std, -10.0, 10.0), np.tanh(obs[..., ObsLayout.pad] / FINE)], -1)
+        seen = in_frame(np, obs, frame)
+        x = np.concatenate([np.clip((seen - mean) / std, -10.0, 10.0), np.tanh(seen[..., ObsLayout.pad] / FINE)], -1)
         for i, (w, b) in enumerate(layers):
             x = x @ w + b
             if i < len(layers) - 1:
                 x = np.tanh(x)
         v = np.clip(x[..., :3], -scale, scale) if clip else scale * np.tanh(x[..., :3])
-        return v, (x[..., 3:] if gains else None)
+        return velocity_command(np, v, obs, frame, scale), (x[..., 3:] if gains else None)
 
     return act

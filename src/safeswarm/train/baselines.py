@@ -143,11 +143,12 @@ def save_policy(out: Path, algo, ts, sc: Scenario, cfg: TrainConfig, obs_size: i
     tree, hidden, squash = to_policy_tree(algo, ts, obs_size)
     meta = {"kind": "policy", "scenario": sc.name, "obs_size": obs_size, "k_obstacles": sc.sensing.k_obstacles,
             "k_drones": sc.sensing.k_drones, "max_speed": sc.max_speed, "hidden": hidden, "barriernet": False,
-            "algo": cfg.algo, "actor_input": ACTOR_INPUT, "squash": squash, "trained_with": "rejax"}
+            "algo": cfg.algo, "actor_input": ACTOR_INPUT, "squash": squash, "trained_with": "rejax",
+            "action_frame": cfg.action_frame}
     checkpoint.save(out, "policy", tree, meta)
 
 
-def _evaluator(sc: Scenario, safety: SafetyConfig | None, algo, ts, episodes: int, seed: int):
+def _evaluator(sc: Scenario, safety: SafetyConfig | None, cfg: TrainConfig, algo, ts, episodes: int, seed: int):
     """ts → the evaluator's summary of `episodes` deterministic episodes of the training scenario."""
     from safeswarm.evaluation.runner import run_episodes
     from safeswarm.evaluation.summary import summarize
@@ -155,7 +156,8 @@ def _evaluator(sc: Scenario, safety: SafetyConfig | None, algo, ts, episodes: in
 
     env = LandingEnv(sc, episodes, safety)
     _, hidden, squash = to_policy_tree(algo, ts, env.obs_size)  # the shapes, fixed for the run
-    meta = {"hidden": hidden, "barriernet": False, "max_speed": sc.max_speed, "squash": squash}
+    meta = {"hidden": hidden, "barriernet": False, "max_speed": sc.max_speed, "squash": squash,
+            "action_frame": cfg.action_frame}
 
     def metrics(ts):  # the parameters are arguments of the episodes' program: it compiles once
         tree, _, _ = to_policy_tree(algo, ts, env.obs_size)
@@ -169,7 +171,7 @@ def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | No
     from safeswarm.train.run import check_init_actor, prepare_folder
 
     check_init_actor(cfg)
-    env = SingleDroneLanding(sc, safety)  # refuses a scenario with more than one drone
+    env = SingleDroneLanding(sc, safety, pad_frame=cfg.action_frame == "pad")  # refuses a scenario with more than one drone
     algo = make_algo(cfg, env)
     ts = init_state(algo, jax.random.key(cfg.seed))
     if cfg.init_actor:
@@ -186,7 +188,7 @@ def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | No
         write_text_atomic(log_path, "".join(json.dumps(h) + "\n" for h in history))
     chunk = cfg.worlds * cfg.rollout
     step = jax.jit(lambda ts: algo.train(train_state=ts)[0])
-    evaluate = _evaluator(sc, safety, algo, ts, EVAL_EPISODES, cfg.seed + 10_000)
+    evaluate = _evaluator(sc, safety, cfg, algo, ts, EVAL_EPISODES, cfg.seed + 10_000)
     end = cfg.updates if stop_after is None else min(cfg.updates, start + stop_after)
     bar = tqdm(total=cfg.updates, initial=start, unit="chunk", disable=not progress, desc=f"{cfg.algo} {sc.name}")
     t0 = time.perf_counter()

@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, fields
 from safeswarm.errors import SafeSwarmError
 
 ALGOS = ("mappo", "ippo", "marlander", "ppo", "td3")
+ACTION_FRAMES = ("pad", "world")
 MARLANDER_MAX_SPEED = 3.0
 """m/s: MARLander's swarm flies at up to 3 m/s, with no safety layer between policy and drone."""
 
@@ -34,6 +35,10 @@ class TrainConfig:
     max_grad_norm: float = 0.5
     hidden: tuple[int, ...] = (128, 128)
     init_log_std: float = -0.5
+    action_frame: str = "pad"
+    """pad: the actor's velocity is relative to its pad's (the drone is sent pad velocity +
+    action), so it keeps up with a moving pad without having to learn to; world: the action is
+    the velocity. The same on static pads. Stored with the policy (`networks.velocity_command`)."""
     correction_penalty: float = 1.0
     """Weight of −‖u_safe − u_nominal‖² in the reward: the policy learns not to lean on the filter."""
     barriernet: bool = False
@@ -64,6 +69,8 @@ class TrainConfig:
                 raise SafeSwarmError(f"{f}: must be > 0 (got {getattr(self, f)})")
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1):
             raise SafeSwarmError("gamma must be in (0, 1] and gae_lambda in [0, 1]")
+        if self.action_frame not in ACTION_FRAMES:
+            raise SafeSwarmError(f"action_frame: {self.action_frame!r}; known: {', '.join(ACTION_FRAMES)}")
         if not self.hidden or min(self.hidden) < 1:
             raise SafeSwarmError(f"hidden: layer sizes must be >= 1 (got {list(self.hidden)})")
         return self

@@ -21,7 +21,8 @@ from safeswarm.env.landing_env import LandingEnv, Observation
 from safeswarm.safety.barriers import alpha_from_logits
 from safeswarm.train.config import TrainConfig
 from safeswarm.train.gae import gae
-from safeswarm.train.networks import Actor, Critic, actor_input, actor_input_size, entropy, gaussian_log_prob
+from safeswarm.train.networks import (Actor, Critic, actor_input, actor_input_size, entropy, gaussian_log_prob,
+                                      in_frame, velocity_command)
 from safeswarm.train.normalize import RunningStats
 
 N_GAINS = 3  # class-K gains per constraint kind, when the actor emits them
@@ -80,12 +81,17 @@ class MAPPO:
         ids = jnp.broadcast_to(jnp.eye(self.n), (b, self.n, self.n))
         return jnp.concatenate([jnp.broadcast_to(obs.state[:, None], (b, self.n, obs.state.shape[-1])), ids], -1)
 
+    def actor_obs(self, local: Array) -> Array:
+        """What the actor reads of the local observations (and its normaliser learns from)."""
+        return in_frame(jnp, local, self.cfg.action_frame == "pad")
+
     def act(self, params: Params, stats: RunningStats, local: Array, key: Array | None):
         """(z, action, gains) for local observations; key None: the mean action (deterministic)."""
-        mean, log_std, logits = self.actor.apply(params.actor, actor_input(stats, local))
+        mean, log_std, logits = self.actor.apply(params.actor, actor_input(stats, self.actor_obs(local)))
         z = mean if key is None else mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
         gains = alpha_from_logits(jnp, self.env.safety, logits) if self.cfg.barriernet else None
-        return z, self.scale * jnp.tanh(z), gains, mean, log_std
+        action = velocity_command(jnp, self.scale * jnp.tanh(z), local, self.cfg.action_frame == "pad", self.scale)
+        return z, action, gains, mean, log_std
 
     def value(self, learner: "Learner", obs: Observation) -> Array:
         """The value in reward units: the critic predicts returns standardised by the running
@@ -187,7 +193,7 @@ class MAPPO:
             s, nxt, reward, done, info = env.step(s, action, gains)
             reward = reward - cfg.correction_penalty * info.filtered.correction ** 2
             v_final = self.value(lr, info.final_obs)
-            out = dict(local=obs.local, critic_in=self.critic_input(obs), active=obs.active, z=z,
+            out = dict(local=self.actor_obs(obs.local), critic_in=self.critic_input(obs), active=obs.active, z=z,
                        logp=gaussian_log_prob(z, mean, log_std), value=v, reward=reward,
                        terminal=info.agent_done, done=done, truncated=info.truncated, final_value=v_final,
                        success=info.final.success, collided=jnp.any(info.final.collisions, -1),

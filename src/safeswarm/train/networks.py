@@ -1,7 +1,7 @@
 """The shared actor (each drone's local observation → bounded velocity) and the critics.
 
 The actor's velocity is a tanh-squashed Gaussian scaled to the speed limit: a = v_max·tanh(z),
-z ~ N(μ(o), σ). Rollouts keep z, so the PPO ratio needs only the Gaussian (the tanh Jacobian is
+z ~ N(μ(o), σ), by default relative to the drone's pad (`velocity_command`). Rollouts keep z, so the PPO ratio needs only the Gaussian (the tanh Jacobian is
 the same under old and new parameters); `log_prob` gives the bounded action's own density.
 With BarrierNet the actor also outputs logits for the safety filter's class-K gains.
 """
@@ -33,6 +33,27 @@ def actor_input(stats, local: Array) -> Array:
 
 def actor_input_size(obs_size: int) -> int:
     return obs_size + 3
+
+
+def in_frame(xp, local, pad_frame):
+    """The local observation as the actor reads it (numpy or JAX, `xp`): as it is (world
+    frame), or with `pad_frame` the drone's own velocity relative to its pad's — everything
+    else in it already is relative (the pad's and the neighbours' positions and velocities) or
+    the same in either frame. With `velocity_command`, an actor in the pad's frame flies a
+    moving pad as it flies a static one."""
+    from safeswarm.env.observation import ObsLayout
+
+    own = local[..., ObsLayout.vel] - pad_frame * local[..., ObsLayout.pad_vel]
+    return xp.concatenate([own, local[..., ObsLayout.vel.stop:]], -1)
+
+
+def velocity_command(xp, velocity, local, pad_frame, scale: float):
+    """The velocity a drone is sent for the actor's bounded output `velocity` and the raw local
+    observation: the output itself (world frame), or with `pad_frame` the pad's velocity plus
+    it, within the speed limit per axis."""
+    from safeswarm.env.observation import ObsLayout
+
+    return xp.clip(velocity + pad_frame * local[..., ObsLayout.pad_vel], -scale, scale)
 
 
 class MLP(nn.Module):

@@ -45,7 +45,7 @@ def save_policy(out: Path, algo: MAPPO, learner, sc: Scenario, cfg: TrainConfig)
     meta = {"kind": "policy", "scenario": sc.name, "obs_size": algo.env.obs_size,
             "k_obstacles": sc.sensing.k_obstacles, "k_drones": sc.sensing.k_drones,
             "max_speed": sc.max_speed, "hidden": list(cfg.hidden), "barriernet": cfg.barriernet,
-            "algo": cfg.algo, "actor_input": ACTOR_INPUT}
+            "algo": cfg.algo, "actor_input": ACTOR_INPUT, "action_frame": cfg.action_frame}
     checkpoint.save(out, "policy", tree, meta)
 
 
@@ -93,7 +93,9 @@ def prepare_folder(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, 
             previous = json.loads(config_path.read_text())
         except ValueError as e:
             raise SafeSwarmError(f"{config_path}: not readable ({e})") from None
-        # The same run may be extended (more updates); anything else is another run.
+        # The same run may be extended (more updates); anything else is another run. Runs from
+        # before the pad-relative action flew in the world frame.
+        previous["train"].setdefault("action_frame", "world")
         strip = lambda d: {**d, "train": {k: v for k, v in d["train"].items() if k != "updates"}}
         if strip(previous) != strip(json.loads(json.dumps(described))):
             raise SafeSwarmError(f"{out}: holds a run with another configuration; use a new --out")
