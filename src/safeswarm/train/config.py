@@ -40,7 +40,9 @@ class TrainConfig:
     action), so it keeps up with a moving pad without having to learn to; world: the action is
     the velocity. The same on static pads. Stored with the policy (`networks.velocity_command`)."""
     correction_penalty: float = 1.0
-    """Weight of −‖u_safe − u_nominal‖² in the reward: the policy learns not to lean on the filter."""
+    """Weight of −‖u_safe − u_nominal‖² in the reward: the policy learns not to lean on the filter.
+    MAPPO, IPPO and marlander only: rejax's PPO and TD3 learn from the environment's reward as it
+    is (their shipped policies were trained so)."""
     barriernet: bool = False
     """The actor also emits the safety filter's class-K gains (BarrierNet)."""
     checkpoint_every: int = 10
