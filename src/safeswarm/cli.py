@@ -275,7 +275,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     check_feasible(sc)
     cfg = TrainConfig(algo=args.algo, seed=args.seed)
     overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "epochs", "minibatches",
-                                               "action_frame", "checkpoint_every", "devices", "init_actor") if getattr(args, k) is not None}
+                                               "action_frame", "checkpoint_every", "devices", "init_actor")
+                 if getattr(args, k) is not None}
     if args.init_actor:
         from safeswarm.policies.pretrained import policy_folder
 

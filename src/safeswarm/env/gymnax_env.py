@@ -2,9 +2,10 @@
 
 The scenario must have one drone. Its observation is what our actor reads before normalising:
 the local observation (in the pad's frame by default, `train.networks.in_frame`) and the
-close-up view of the pad (`train.networks.actor_input` without the normaliser), so a policy learned here converts exactly into our policy format and flies
-every scenario with the same observation layout, one copy per drone. The safety filter, if
-given, sits in the environment between the learner's action and the drone, as in MAPPO.
+close-up view of the pad (`train.networks.actor_input` without the normaliser), so a policy
+learned here converts exactly into our policy format and flies every scenario with the same
+observation layout, one copy per drone. The safety filter, if given, sits in the environment
+between the learner's action and the drone, as in MAPPO.
 """
 
 from __future__ import annotations
@@ -69,7 +70,8 @@ class SingleDroneLanding(environment.Environment):
         s, obs, reward, done, info = self.env.step_once(state.world, command.reshape(1, 1, 3))
         landed = info.agent_landed[0, 0]
         crashed = info.agent_done[0, 0] & ~landed
-        return (self._obs(obs), State(world=s, time=state.time + 1, local=obs.local[0, 0]), reward[0, 0], done[0],
+        nxt = State(world=s, time=state.time + 1, local=obs.local[0, 0])
+        return (self._obs(obs), nxt, reward[0, 0], done[0],
                 {"landed": landed, "crashed": crashed})
 
     def is_terminal(self, state: State, params) -> jax.Array:

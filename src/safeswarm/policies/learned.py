@@ -2,8 +2,8 @@
 
 Deterministic: the actor's mean velocity, squashed to the speed limit (tanh; a policy whose
 metadata says `squash: clip` — rejax's PPO — is clipped to it instead), relative to the drone's
-pad where its metadata says `action_frame: pad` (policies from before it have none: world). The file is checked
-against the environment it is asked to fly: a policy trained for another observation layout is
+pad where its metadata says `action_frame: pad` (policies from before it have none: world). The
+file is checked against the environment it is asked to fly: a policy trained for another observation layout is
 refused with one line, not run on the wrong inputs.
 """
 
@@ -27,8 +27,12 @@ from safeswarm.train.normalize import RunningStats
 SQUASH = ("tanh", "clip")
 
 
+def action_frame(meta: dict) -> str:
+    return meta.get("action_frame", "world")  # policies from before the frame was recorded
+
+
 def pad_frame(meta: dict) -> bool:
-    return meta.get("action_frame", "world") == "pad"
+    return action_frame(meta) == "pad"
 
 
 def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
@@ -44,8 +48,8 @@ def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
                              f"scenario {env.scenario.name} gives {env.obs_size}")
     if meta.get("squash", "tanh") not in SQUASH:
         raise SafeSwarmError(f"--policy {folder}: unknown output squash {meta.get('squash')!r}")
-    if meta.get("action_frame", "world") not in ACTION_FRAMES:
-        raise SafeSwarmError(f"--policy {folder}: unknown action frame {meta.get('action_frame')!r}")
+    if action_frame(meta) not in ACTION_FRAMES:
+        raise SafeSwarmError(f"--policy {folder}: unknown action frame {action_frame(meta)!r}")
     if meta.get("actor_input") != ACTOR_INPUT:
         raise SafeSwarmError(f"--policy {folder}: its actor reads {meta.get('actor_input', 'an older input')!r}, "
                              f"this version feeds {ACTOR_INPUT!r}; retrain it")

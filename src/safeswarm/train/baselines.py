@@ -171,7 +171,7 @@ def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | No
     from safeswarm.train.run import check_init_actor, prepare_folder
 
     check_init_actor(cfg)
-    env = SingleDroneLanding(sc, safety, pad_frame=cfg.action_frame == "pad")  # refuses a scenario with more than one drone
+    env = SingleDroneLanding(sc, safety, pad_frame=cfg.pad_frame)  # refuses a scenario with more than one drone
     algo = make_algo(cfg, env)
     ts = init_state(algo, jax.random.key(cfg.seed))
     if cfg.init_actor:

@@ -77,6 +77,10 @@ class TrainConfig:
             raise SafeSwarmError(f"hidden: layer sizes must be >= 1 (got {list(self.hidden)})")
         return self
 
+    @property
+    def pad_frame(self) -> bool:
+        return self.action_frame == "pad"
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["hidden"] = list(self.hidden)

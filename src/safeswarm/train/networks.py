@@ -1,8 +1,9 @@
 """The shared actor (each drone's local observation → bounded velocity) and the critics.
 
 The actor's velocity is a tanh-squashed Gaussian scaled to the speed limit: a = v_max·tanh(z),
-z ~ N(μ(o), σ), by default relative to the drone's pad (`velocity_command`). Rollouts keep z, so the PPO ratio needs only the Gaussian (the tanh Jacobian is
-the same under old and new parameters); `log_prob` gives the bounded action's own density.
+z ~ N(μ(o), σ), by default relative to the drone's pad (`velocity_command`). Rollouts keep z,
+so the PPO ratio needs only the Gaussian (the tanh Jacobian is the same under old and new
+parameters); `log_prob` gives the bounded action's own density.
 With BarrierNet the actor also outputs logits for the safety filter's class-K gains.
 """
 
