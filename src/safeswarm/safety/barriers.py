@@ -93,6 +93,16 @@ class SafetyConfig:
     turned along the solid's side (0: none) — the way out of the barrier's deadlock."""
     escape_band: float = 0.15
     """m of clearance beyond the safety radius within which a solid turns commands aside."""
+    crowd_floor: bool = True
+    """In a scenario with pedestrians, keep the drone above their heads except over its own pad."""
+    crowd_clearance: float = 0.1
+    """m the drone's bottom keeps above the pedestrians' heads, away from its own pad, in a
+    scenario with pedestrians. They may walk faster than a drone flies and ignore drones, so at
+    head height no barrier can promise to keep clear of them; above them nothing can reach it."""
+    crowd_funnel: float = 0.3
+    """m of horizontal distance, beyond the pad's approach ramp, over which the floor comes down
+    from above the pedestrians to the pad: the drone descends through the crowd only in a funnel
+    over its own pad, which the pedestrians walk around."""
 
     def validate(self, path: str = "safety") -> None:
         for f in fields(self):
@@ -192,9 +202,12 @@ def escape(xp, cfg: SafetyConfig, radius: float, u, vec, mask):
     return xp.concatenate([u[..., :2] + push, u[..., 2:]], axis=-1)
 
 
-def floor_height(xp, cfg: SafetyConfig, pos, drone_radius: float, pad=None, pad_radius: float = 0.0):
+def floor_height(xp, cfg: SafetyConfig, pos, drone_radius: float, pad=None, pad_radius: float = 0.0,
+                 crowd_top: float = 0.0):
     """The lowest the drone's bottom may go (...,): the floor margin, or, given its own pad's top
-    centre pad (..., 3), the landing-aware floor (the pad's top over it, a clearance above it away)."""
+    centre pad (..., 3), the landing-aware floor (the pad's top over it, a clearance above it away);
+    given the pedestrians' height crowd_top (> 0), away from the pad that clearance is above their
+    heads, and the drone comes down to its pad in a funnel (`crowd_funnel`)."""
     floor = xp.full(pos.shape[:-1], cfg.margin, dtype=pos.dtype)
     if pad is None:
         return floor
@@ -206,7 +219,12 @@ def floor_height(xp, cfg: SafetyConfig, pos, drone_radius: float, pad=None, pad_
     # better centred, the sooner the touchdown (a funnel), and the rim keeps its clearance.
     inner = pad_radius - cfg.approach_inset
     dip = cfg.touchdown_depth * xp.clip(1.0 - dist / max(inner, 1e-6), 0.0, 1.0)
-    return top + away * (far - top) - dip
+    landing = top + away * (far - top) - dip
+    if crowd_top <= 0 or not cfg.crowd_floor:
+        return landing
+    outside = xp.clip((dist - (pad_radius + cfg.approach_ramp)) / max(cfg.crowd_funnel, 1e-6), 0.0, 1.0)
+    over_crowd = xp.maximum(far, crowd_top + cfg.crowd_clearance)
+    return xp.maximum(landing, top + outside * (over_crowd - top))
 
 
 def descent_cap(xp, cfg: SafetyConfig, pos, drone_half_height: float, max_speed: float, pad=None,

@@ -29,6 +29,7 @@ class Limits:
     max_accel: float  # m/s² per axis the filter may plan with: the drone's reference velocity slews
     # toward a command by at most MAX_ACCEL as a vector, so the box the filter plans in is the one
     # inscribed in that ball (every command in it is reached within the step, as planned)
+    crowd_top: float = 0.0  # the pedestrians' height, 0 without pedestrians (the crowd floor)
 
     @classmethod
     def of(cls, scenario) -> "Limits":
@@ -37,7 +38,8 @@ class Limits:
         sc = scenario
         return cls(dt=sc.dt, drone_radius=sc.drones.radius, drone_half_height=sc.drones.height / 2,
                    half_size=(sc.arena.size[0] / 2, sc.arena.size[1] / 2), ceiling=sc.arena.ceiling,
-                   max_speed=sc.max_speed, pad_radius=sc.pads.radius, max_accel=MAX_ACCEL / 3 ** 0.5)
+                   max_speed=sc.max_speed, pad_radius=sc.pads.radius, max_accel=MAX_ACCEL / 3 ** 0.5,
+                   crowd_top=sc.pedestrians.height if sc.pedestrians.count else 0.0)
 
 
 class Sensed(NamedTuple):
@@ -77,7 +79,7 @@ def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: 
                                solids.mask, alpha, u_ref)
     da, db, dm, _ = drone_rows(xp, cfg, lim.dt, lim.drone_radius, drones.vec, drones.vel, drones.tag,
                                drones.mask, alpha, u_ref)
-    floor = floor_height(xp, cfg, pos, lim.drone_radius, pad, lim.pad_radius)
+    floor = floor_height(xp, cfg, pos, lim.drone_radius, pad, lim.pad_radius, lim.crowd_top)
     lo, hi = bounds(xp, cfg, lim.dt, pos, alpha, lim.half_size, lim.ceiling, lim.drone_half_height, lim.max_speed,
                     u_ref, lim.max_accel, floor,
                     descent_cap(xp, cfg, pos, lim.drone_half_height, lim.max_speed, pad, lim.pad_radius))
