@@ -1,7 +1,9 @@
 """The filter in closed loop, in the cases that break naive filters.
 
 One scenario (4 drones, 3 pedestrians, each drone seeing only its 2 nearest drones), staged by
-editing the world state; the nominal commands are deliberately unsafe, held constant.
+editing the world state; the nominal commands are deliberately unsafe, held constant. The
+barrier cases fly at head height, so the crowd floor (which would lift the drones above the
+pedestrians, out of the case) is off for them; `crowd_env` has it on.
 """
 
 from __future__ import annotations
@@ -16,18 +18,28 @@ from helpers import fixed, place_drone
 from safeswarm.env.landing_env import LandingEnv
 from safeswarm.safety import SafetyConfig
 from safeswarm.scenario.spec import Arena, Sensing
-from safeswarm.world.world import DRONE, FLYING, OBSTACLE, PEDESTRIAN
+from safeswarm.world.world import DRONE, FLYING, LANDED, OBSTACLE, PEDESTRIAN
 
 FAR = [(-3.5, -3.5, 1.0), (3.5, -3.5, 1.0), (-3.5, 3.5, 1.0), (3.5, 3.5, 1.0)]
 PARKED = np.array([[-3.6, 0.0], [3.6, 0.0], [0.0, 3.6]], np.float32)  # pedestrians out of the way
 
 
+PADS = ((-3.0, -2.0), (3.0, -2.0), (-3.0, 2.0), (3.0, 2.0))
+
+
+def _scenario():
+    return fixed(n=4, starts=FAR, pads=PADS, pedestrians=3, arena=Arena(size=(8.0, 8.0), ceiling=3.0),
+                 sensing=Sensing(k_obstacles=4, k_drones=2), time_limit=20.0)
+
+
 @pytest.fixture(scope="module")
 def env():
-    sc = fixed(n=4, starts=FAR, pads=((-3.0, -2.0), (3.0, -2.0), (-3.0, 2.0), (3.0, 2.0)), pedestrians=3,
-               arena=Arena(size=(8.0, 8.0), ceiling=3.0), sensing=Sensing(k_obstacles=4, k_drones=2),
-               time_limit=20.0)
-    return LandingEnv(sc, 1, SafetyConfig())
+    return LandingEnv(_scenario(), 1, SafetyConfig(crowd_floor=False))
+
+
+@pytest.fixture(scope="module")
+def crowd_env():
+    return LandingEnv(_scenario(), 1, SafetyConfig())
 
 
 def stage(env, drones, peds=None, goals=None, speeds=None):
@@ -128,3 +140,18 @@ def test_pedestrian_faster_than_the_drone_raises_the_flag_and_brakes(env):
             assert float(np.dot(f.u[0, 0, :2] - ref[0, :2], away)) >= -1e-6
     if events(s, 0) & PEDESTRIAN:
         assert np.asarray(s.log)[0, 0, 5] > 0, "a collision must coincide with a logged slack event"
+
+
+def test_among_pedestrians_a_drone_is_kept_above_their_heads_until_it_is_over_its_pad(crowd_env):
+    env = crowd_env
+    sc, cfg = env.scenario, env.safety
+    # Drone 0 over its pad, asked straight down; drone 1 far from its pad at 1 m, also asked down.
+    drones = [(*PADS[0], 2.2), (0.0, 0.0, 1.0)] + FAR[2:]
+    s = stage(env, drones)
+    s, log = fly(env, s, [[0, 0, -0.5], [0, 0, -0.3], [0, 0, 0], [0, 0, 0]], 200)
+    assert int(s.status[0, 0]) == LANDED, "the funnel over the pad must let the drone land"
+    bottom = np.array([p[1, 2] for _, p, _, _, _ in log]) - sc.drones.height / 2
+    over_heads = sc.pedestrians.height + cfg.crowd_clearance
+    assert bottom[-1] > over_heads - 0.02, "away from its pad the drone must end above the pedestrians"
+    assert np.all(np.diff(bottom[:25]) > 0), "lifted from head height, not let down"
+    assert events(s, 1) == 0

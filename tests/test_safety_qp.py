@@ -180,6 +180,25 @@ def test_landing_floor_dips_over_the_centre_keeps_the_rim_and_clears_the_pad_awa
     assert float(floor_height(np, cfg, np.zeros(3, np.float32), 0.06)) == pytest.approx(cfg.margin)  # no pad
 
 
+def test_with_pedestrians_the_floor_is_above_their_heads_except_in_a_funnel_over_the_pad():
+    from safeswarm.safety.barriers import floor_height
+
+    cfg, r, heads = SafetyConfig(), 0.15, 1.75
+    pad = np.array([1.0, 2.0, 0.1], np.float32)
+
+    def at(d, config=cfg, crowd=heads):
+        return float(floor_height(np, config, np.array([1.0 + d, 2.0, 0.5], np.float32), 0.06, pad, r, crowd))
+
+    landing = lambda d: at(d, crowd=0.0)  # noqa: E731
+    for d in (0.0, 0.05, r, r + cfg.approach_ramp):  # over the pad and its approach ramp: as without pedestrians
+        assert at(d) == pytest.approx(landing(d), abs=1e-6)
+    edge = r + cfg.approach_ramp
+    assert landing(edge) < at(edge + cfg.crowd_funnel / 2) < heads  # the funnel's side
+    for d in (edge + cfg.crowd_funnel, 1.0, 3.0):
+        assert at(d) == pytest.approx(heads + cfg.crowd_clearance, abs=1e-6)
+    assert at(1.0, config=SafetyConfig(crowd_floor=False)) == pytest.approx(landing(1.0), abs=1e-6)
+
+
 def test_near_its_pad_a_drone_is_asked_down_no_faster_than_the_landing_speed():
     from safeswarm.safety.barriers import bounds, descent_cap, floor_height
 

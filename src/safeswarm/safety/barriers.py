@@ -224,7 +224,8 @@ def floor_height(xp, cfg: SafetyConfig, pos, drone_radius: float, pad=None, pad_
         return landing
     outside = xp.clip((dist - (pad_radius + cfg.approach_ramp)) / max(cfg.crowd_funnel, 1e-6), 0.0, 1.0)
     over_crowd = xp.maximum(far, crowd_top + cfg.crowd_clearance)
-    return xp.maximum(landing, top + outside * (over_crowd - top))
+    # Only beyond the approach ramp: over the pad the landing floor's dip must stay.
+    return xp.where(outside > 0, xp.maximum(landing, top + outside * (over_crowd - top)), landing)
 
 
 def descent_cap(xp, cfg: SafetyConfig, pos, drone_half_height: float, max_speed: float, pad=None,

@@ -2,9 +2,12 @@
 
 Placement is sequential rejection sampling with a fixed number of candidates per item, so it
 compiles to a fixed-size program: each item takes its first candidate that clears everything
-placed before it. If no candidate clears, the layout is flagged infeasible (never silently used
-as if it were fine): the world counts such episodes, and `check_feasible` refuses scenarios
-where it happens often.
+placed before it. Where no candidate clears, an earlier choice has usually left no room (more
+candidates barely help: on `moving` 6.9 % of layouts fail with 48, 3.6 % with 192), so a failed
+layout is drawn again whole from a key derived from its own (`sample_layouts`, up to `TRIES`
+draws). A layout that still fails is flagged infeasible (never silently used as if it were
+fine): the world counts such episodes, and `check_feasible` refuses scenarios where it happens
+often.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from safeswarm.scenario.spec import Scenario
 from safeswarm.world.pads import MOTION_CODES
 
 CANDIDATES = 48
+TRIES = 4
 
 
 @struct.dataclass
@@ -191,10 +195,34 @@ def sample_layout(key: Array, sc: Scenario) -> Layout:
                   mass_scale=mass_scale, ok=ok)
 
 
+def sample_layouts(keys: Array, sc: Scenario, tries: int = TRIES) -> Layout:
+    """One layout per key (B,): each key's first complete draw of `tries`. The first draw uses
+    the key itself, so a layout complete at the first draw is the same as `sample_layout`'s;
+    redraws use keys folded from it, so each layout still depends on its own key only. Redraws
+    run only while some layout of the batch is still incomplete."""
+    draw = jax.vmap(lambda k: sample_layout(k, sc))
+    first = draw(keys)
+
+    def redraw(carry):
+        t, layout = carry
+        again = draw(jax.vmap(lambda k: jax.random.fold_in(k, t))(keys))
+        keep = layout.ok
+        pick = lambda old, new: jnp.where(keep.reshape(keep.shape + (1,) * (old.ndim - 1)), old, new)  # noqa: E731
+        return t + 1, jax.tree.map(pick, layout, again)
+
+    def incomplete(carry):
+        t, layout = carry
+        return (t < tries) & ~jnp.all(layout.ok)
+
+    _, layout = jax.lax.while_loop(incomplete, redraw, (jnp.ones((), jnp.uint32), first))
+    return layout
+
+
 def check_feasible(sc: Scenario, samples: int = 128, required: float = 0.95) -> float:
-    """Fraction of `samples` random layouts that place everything; refuse a scenario below `required`."""
+    """Fraction of `samples` random layouts that place everything (redraws included); refuse a
+    scenario below `required`."""
     keys = jax.random.split(jax.random.key(12345), samples)
-    ok = np.asarray(jax.jit(jax.vmap(lambda k: sample_layout(k, sc).ok))(keys))
+    ok = np.asarray(jax.jit(lambda k: sample_layouts(k, sc).ok)(keys))
     rate = float(ok.mean())
     if rate < required:
         raise SafeSwarmError(

@@ -23,7 +23,7 @@ from safeswarm.scenario.spec import Scenario
 from safeswarm.world import geometry as geo
 from safeswarm.world.crowd import Crowd, crowd_step
 from safeswarm.world.drones import build_groups, physics_step, set_start, velocity_setpoint
-from safeswarm.world.layout import Layout, sample_layout
+from safeswarm.world.layout import Layout, sample_layouts
 from safeswarm.world.pads import pad_motion
 
 FLYING, LANDED, CRASHED = 0, 1, 2
@@ -162,7 +162,7 @@ class World:
         return self._build(layout, self._sample(split[1]), split[2], jnp.zeros((), jnp.int32))
 
     def _sample(self, keys: Array) -> Layout:
-        return jax.vmap(lambda k: sample_layout(k, self.scenario))(keys)
+        return sample_layouts(keys, self.scenario)
 
     def _build(self, layout: Layout, next_layout: Layout, run_keys: Array, tick: Array) -> WorldState:
         sc = self.scenario
