@@ -205,3 +205,27 @@ def test_sampled_pads_and_starts_keep_clear_of_fixed_obstacles():
     for centre, rho in (((0.0, 0.0), 0.5), ((1.5, -1.0), float(np.hypot(0.4, 0.3)))):
         assert np.linalg.norm(pads - centre, axis=-1).min() >= rho + sc.pads.radius
         assert np.linalg.norm(starts - centre, axis=-1).min() >= rho + sc.drones.radius
+
+
+def test_a_layout_that_cannot_be_completed_is_drawn_again_and_complete_ones_are_kept():
+    import jax
+    import numpy as np
+
+    from safeswarm.scenario import load
+    from safeswarm.world.layout import sample_layout, sample_layouts
+
+    sc = load("moving")  # its wide pad paths leave no room in about 7 % of first draws
+    keys = jax.random.split(jax.random.key(3), 512)
+    first = jax.vmap(lambda k: sample_layout(k, sc))(keys)
+    final = sample_layouts(keys, sc)
+    ok0 = np.asarray(first.ok)
+    assert 0 < (~ok0).sum() < 100, "the case needs some incomplete first draws"
+    assert np.asarray(final.ok).all()
+    for name in ("pad_origin", "start", "cyl", "box"):
+        a, b = np.asarray(getattr(first, name)), np.asarray(getattr(final, name))
+        assert np.array_equal(a[ok0], b[ok0]), f"{name}: a complete first draw must be kept as it is"
+        assert not np.array_equal(a[~ok0], b[~ok0]), f"{name}: an incomplete draw must be replaced"
+    # Each layout depends only on its own key: the same key alone gives the same layout.
+    bad = int(np.nonzero(~ok0)[0][0])
+    alone = sample_layouts(keys[bad:bad + 1], sc)
+    assert np.array_equal(np.asarray(alone.start)[0], np.asarray(final.start)[bad])
