@@ -222,3 +222,35 @@ def test_near_its_pad_a_drone_is_asked_down_no_faster_than_the_landing_speed():
     assert capped == pytest.approx(free)
     capped, free = lowest((0.0, 0.0), cfg.landing_zone + 0.2)  # above the zone: no cap
     assert capped == pytest.approx(free)
+
+
+# -- the deadlock escape's sense --------------------------------------------------------------
+def test_the_escape_turns_the_other_way_every_escape_flip_seconds_in_both_backends():
+    from safeswarm.safety.barriers import escape_turn
+
+    cfg, hz = SafetyConfig(escape_flip=2.0), 25
+    steps = np.arange(0, 200)
+    turn = escape_turn(np, cfg, steps, hz)
+    assert np.array_equal(turn, np.asarray(escape_turn(jnp, cfg, jnp.asarray(steps), hz)))
+    assert np.all(turn[:50] == 1) and np.all(turn[50:100] == -1) and np.all(turn[100:150] == 1)
+    assert np.all(escape_turn(np, SafetyConfig(escape_flip=0.0), steps, hz) == 1)
+
+
+def test_a_diagonal_command_into_a_box_face_is_held_counter_clockwise_and_freed_clockwise():
+    # The stall the flip is for: the counter-clockwise push cancels exactly the slide a 45°
+    # command would make along an axis-aligned face.
+    from safeswarm.safety.barriers import STATIC
+    from safeswarm.safety.filter import Limits, Sensed, filter_velocity
+    from safeswarm.scenario import load
+
+    cfg, lim = SafetyConfig(), Limits.of(load("static"))
+    gap = lim.drone_radius + cfg.margin + 1e-3  # at the barrier
+    solids = Sensed(vec=np.array([[[-gap, 0.0, 0.0]]], np.float32), vel=np.zeros((1, 1, 3), np.float32),
+                    tag=np.array([[STATIC]]), mask=np.array([[True]]))
+    drones = Sensed(vec=np.zeros((1, 1, 3), np.float32), vel=np.zeros((1, 1, 3), np.float32),
+                    tag=np.array([[False]]), mask=np.array([[False]]))
+    pos, u = np.array([[0.0, 0.0, 1.5]], np.float32), np.array([[-0.9, -0.9, 0.0]], np.float32)
+    held = filter_velocity(np, cfg, lim, pos, u, solids, drones, turn=np.array([1.0], np.float32)).u[0]
+    freed = filter_velocity(np, cfg, lim, pos, u, solids, drones, turn=np.array([-1.0], np.float32)).u[0]
+    assert np.linalg.norm(held[:2]) < 0.05
+    assert freed[1] < -0.5 and abs(freed[0]) < 0.05  # slides along the face, the way it leans

@@ -153,6 +153,7 @@ class GroundStation:
 
     # -- the policy loop ----------------------------------------------------------------------
     def fly(self, duration_s: float) -> None:
+        from safeswarm.safety.barriers import escape_turn
         from safeswarm.safety.filter import Sensed, filter_velocity
 
         sw, il = self.swarm, self.swarm.interlocks
@@ -202,7 +203,9 @@ class GroundStation:
                                         Sensed(*(np.asarray(x) for x in solids)),
                                         Sensed(*(np.asarray(x) for x in drones)),
                                         u_ref=np.stack([st.command for st in self.state]).astype(np.float32),
-                                        pad=pads.astype(np.float32))
+                                        pad=pads.astype(np.float32),
+                                        turn=escape_turn(np, self.safety, np.full(self.n, int((now - start) / period)),
+                                                         sw.policy_hz))
                     u, changed = np.asarray(f.u, float), np.asarray(f.changed)
                     for i in np.flatnonzero(flying):
                         self.links[i].send_velocity_world(u[i])

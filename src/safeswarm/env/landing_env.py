@@ -20,7 +20,7 @@ from safeswarm.env import filter_log
 from safeswarm.env.metrics import EpisodeMetrics, episode_metrics
 from safeswarm.env.observation import ObsLayout, global_state, local_observation
 from safeswarm.env.reward import RewardTerms, reward_terms
-from safeswarm.safety.barriers import SafetyConfig
+from safeswarm.safety.barriers import SafetyConfig, escape_turn
 from safeswarm.safety.filter import Filtered, Limits, Sensed, filter_velocity
 from safeswarm.safety.sensing import sense
 from safeswarm.scenario.spec import Scenario
@@ -109,7 +109,9 @@ class LandingEnv:
         sc = self.scenario
         solids, drones = sense(self.world, s, self.world.geometry(s), sc.sensing.k_obstacles, sc.sensing.k_drones)
         return filter_velocity(jnp, self.safety, self.limits, self.world.drone_pos(s), action, solids, drones,
-                               u_ref=self.world.ref_vel(s), alpha=alpha, pad=s.pad_pos)
+                               u_ref=self.world.ref_vel(s), alpha=alpha, pad=s.pad_pos,
+                               turn=escape_turn(jnp, self.safety, jnp.broadcast_to(s.step[:, None], s.status.shape),
+                                               sc.policy_hz))
 
     def _step(self, s: WorldState, action: Array, alpha: Array | None):
         filtered = self._filter(s, action, alpha)

@@ -23,7 +23,7 @@ from safeswarm.errors import SafeSwarmError
 from safeswarm.evaluation.runner import episode_keys
 from safeswarm.pybullet.control import SwarmControl, wrench_rows
 from safeswarm.pybullet.engine import Scene, Touched, connect
-from safeswarm.safety.barriers import SafetyConfig
+from safeswarm.safety.barriers import SafetyConfig, escape_turn
 from safeswarm.safety.filter import Filtered, Sensed, filter_velocity
 from safeswarm.world.world import FLYING, Contacts, select_worlds
 
@@ -105,7 +105,7 @@ class PybulletEpisodes:
         w = self.world
         obs, solids, drones = self.env.perceive(s)
         return (obs.local, solids, drones, w.drone_pos(s), w.ref_vel(s), s.pad_pos, s.pad_vel, s.crowd.pos,
-                s.crowd.vel, s.status)
+                s.crowd.vel, s.status, s.step)
 
     @partial(jax.jit, static_argnums=0)
     def _start(self, s, keys, starting):
@@ -136,7 +136,7 @@ class PybulletEpisodes:
         metrics = episode_metrics(s, self.sc.policy_hz, self.sc.pads.radius)
         return s, (terminated | truncated) & active, metrics, w.drone_vel(s), self._perceive(s)
 
-    def _filter(self, u, alpha, solids, drones, pos, u_ref, pad):
+    def _filter(self, u, alpha, solids, drones, pos, u_ref, pad, step):
         shape = u.shape[:-1]
         if self.safety is None:
             return u, np.zeros(shape, bool), np.zeros(shape), np.zeros(shape, bool)
@@ -147,7 +147,9 @@ class PybulletEpisodes:
             alpha = alpha_from_logits(np, self.safety, alpha)
         f = filter_velocity(np, self.safety, self.env.limits, np.asarray(pos), u.astype(np.float32),
                             np_sensed(solids), np_sensed(drones), u_ref=np.asarray(u_ref), alpha=alpha,
-                            pad=np.asarray(pad))
+                            pad=np.asarray(pad),
+                            turn=escape_turn(np, self.safety, np.broadcast_to(np.asarray(step)[:, None], shape),
+                                             self.sc.policy_hz))
         return f.u, f.changed, f.correction, f.slack_event
 
     # -- episodes ----------------------------------------------------------------------------
@@ -184,7 +186,7 @@ class PybulletEpisodes:
                 return None
             s, masses, perceived = self._start(s, keys[np.maximum(place, 0)], jnp.asarray(starting))
             perceived, masses = jax.device_get((perceived, masses))
-            _, _, _, pos, _, pad_pos, _, crowd_pos, _, status = perceived
+            _, _, _, pos, _, pad_pos, _, crowd_pos, _, status, _ = perceived
             layouts = jax.tree.map(np.asarray, s.layout)
             for e in np.flatnonzero(starting):
                 scenes[e] = Scene(self.clients[e], sc, w.models, jax.tree.map(lambda x: x[e], layouts), pad_pos[e],
@@ -203,12 +205,12 @@ class PybulletEpisodes:
             active = place >= 0
             if not active.any():
                 break
-            obs, solids, drones, pos, u_ref, pad_pos, pad_vel, crowd_pos, crowd_vel, status = perceived
+            obs, solids, drones, pos, u_ref, pad_pos, pad_vel, crowd_pos, crowd_vel, status, step = perceived
             # Pads may move in one episode and stand in the next: decided at every step.
             moving = bool(np.any(pad_vel)) or crowd_pos.shape[1] > 0
             u, alpha = self.policy(rngs, np.asarray(obs))
             u = np.broadcast_to(np.asarray(u, np.float64), obs.shape[:-1] + (3,))
-            u, changed, correction, slack_event = self._filter(u, alpha, solids, drones, pos, u_ref, pad_pos)
+            u, changed, correction, slack_event = self._filter(u, alpha, solids, drones, pos, u_ref, pad_pos, step)
             flying = (np.asarray(status) == FLYING) & active[:, None]
             if sc.sensing.action_latency:
                 cmd, s1 = self._begin(s, np.asarray(u))

@@ -93,6 +93,12 @@ class SafetyConfig:
     turned along the solid's side (0: none) — the way out of the barrier's deadlock."""
     escape_band: float = 0.15
     """m of clearance beyond the safety radius within which a solid turns commands aside."""
+    escape_flip: float = 8.0
+    """s; the escape turns the other way every this many seconds of the episode, the whole swarm
+    at once (one clock, so drones still agree on the rule). Counter-clockwise can cancel a
+    command's own slide along a flat side (a diagonal command into a box face: the drone stays
+    put to the time limit); after at most this long it is turned the way it leans. 0: always
+    counter-clockwise."""
     crowd_floor: bool = True
     """In a scenario with pedestrians, keep the drone above their heads except over its own pad."""
     crowd_clearance: float = 0.1
@@ -174,7 +180,16 @@ def drone_rows(xp, cfg: SafetyConfig, dt: float, drone_radius: float, vec, vel, 
     return a, b, mask & ok, h
 
 
-def escape(xp, cfg: SafetyConfig, radius: float, u, vec, mask):
+def escape_turn(xp, cfg: SafetyConfig, step, policy_hz: int):
+    """The escape's sense (...,) at policy step `step` (...,) of the episode: 1 counter-clockwise,
+    −1 clockwise (`escape_flip`); from whole steps, so every backend switches at the same step."""
+    if cfg.escape_flip <= 0:
+        return xp.ones(xp.shape(step), dtype=np.float32)
+    period = max(int(round(cfg.escape_flip * policy_hz)), 1)
+    return xp.where((step // period) % 2 == 0, 1.0, -1.0).astype(np.float32)
+
+
+def escape(xp, cfg: SafetyConfig, radius: float, u, vec, mask, turn=None):
     """The command u (..., 3) with the part that presses into nearby solids or drones (vec
     (..., k, 3) closest point or other drone − drone, mask (..., k); `radius` their safety
     radius less the margin) turned along their sides.
@@ -187,7 +202,8 @@ def escape(xp, cfg: SafetyConfig, radius: float, u, vec, mask):
     step to step (the drone stayed put), and at a 30° lean threshold 86.5 % of `static` episodes
     succeeded against 94.6 % always counter-clockwise (the same policy, 1,000 episodes). The filter then
     keeps that command safe as it keeps any other. Two drones meeting head-on both turn
-    counter-clockwise, and so pass each other. Where a command leans clockwise along a flat
+    counter-clockwise, and so pass each other. `turn` (..., 1 or −1, `escape_turn`) reverses
+    the sense, for the whole swarm at once. Where a command leans clockwise along a flat
     side, the push can cancel its slide and hold the drone still (seen at box faces), but
     leaving such commands unturned (lean over 0.5) did worse: 88.6 % of 500 `static` episodes
     of seed 7 against 97.6 %, 64 drones timing out against 14 (pretrained:static)."""
@@ -201,6 +217,8 @@ def escape(xp, cfg: SafetyConfig, radius: float, u, vec, mask):
     u_xy = u[..., None, :2]
     press = xp.maximum(-xp.sum(n * u_xy, axis=-1), 0.0)
     t = xp.stack([-n[..., 1], n[..., 0]], axis=-1)  # counter-clockwise about the solid
+    if turn is not None:
+        t = t * turn[..., None, None]
     push = xp.sum((cfg.escape_gain * near * press)[..., None] * t, axis=-2)
     return xp.concatenate([u[..., :2] + push, u[..., 2:]], axis=-1)
 

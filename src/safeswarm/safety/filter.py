@@ -61,7 +61,7 @@ class Filtered(NamedTuple):
 
 
 def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: Sensed, drones: Sensed,
-                    u_ref=None, alpha=None, differentiable: bool = False, pad=None) -> Filtered:
+                    u_ref=None, alpha=None, differentiable: bool = False, pad=None, turn=None) -> Filtered:
     """The command closest to `u_nominal` (..., 3) that keeps every barrier.
 
     u_ref (..., 3): the drone's reference velocity now (the command it is slewing toward
@@ -69,7 +69,8 @@ def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: 
     which velocities the drone can reach, so that "no safe command within reach" is flagged
     instead of flown into. pad (..., 3): the drone's own pad's top centre, for the landing-aware
     floor and the landing speed limit (without it the floor is the floor margin everywhere).
-    alpha (..., 3) overrides the configured class-K gains (BarrierNet).
+    alpha (..., 3) overrides the configured class-K gains (BarrierNet). turn (...,): the deadlock
+    escape's sense, `escape_turn` of the episode's step (default counter-clockwise).
     `differentiable` solves every problem of the batch (JAX can then differentiate through it)
     instead of only those whose nominal command breaks a barrier (same answers, faster).
     """
@@ -89,8 +90,8 @@ def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: 
     # The nominal command is first brought within the speed limit and the step's reach, as the
     # world's slew would do anyway; everything after that is the QP's, and nothing clips its answer.
     u_asked = xp.clip(u_nominal, -lim.max_speed, lim.max_speed)
-    u_nom = escape(xp, cfg, lim.drone_radius, u_asked, solids.vec, solids.mask)
-    u_nom = escape(xp, cfg, 2 * lim.drone_radius, u_nom, drones.vec, drones.mask)
+    u_nom = escape(xp, cfg, lim.drone_radius, u_asked, solids.vec, solids.mask, turn)
+    u_nom = escape(xp, cfg, 2 * lim.drone_radius, u_nom, drones.vec, drones.mask, turn)
     u_nom = xp.clip(u_nom, -lim.max_speed, lim.max_speed)
     if u_ref is not None:
         reach = lim.max_accel * lim.dt
