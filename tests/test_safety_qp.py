@@ -254,3 +254,22 @@ def test_a_diagonal_command_into_a_box_face_is_held_counter_clockwise_and_freed_
     freed = filter_velocity(np, cfg, lim, pos, u, solids, drones, turn=np.array([-1.0], np.float32)).u[0]
     assert np.linalg.norm(held[:2]) < 0.05
     assert freed[1] < -0.5 and abs(freed[0]) < 0.05  # slides along the face, the way it leans
+
+
+def test_just_above_its_pad_a_drone_is_asked_sideways_no_faster_than_the_landing_drift():
+    from safeswarm.safety.barriers import bounds, drift_box
+
+    cfg, dt, hh, r = SafetyConfig(), 0.04, 0.0125, 0.15
+    pad, pad_vel = np.array([0.0, 0.0, 0.1], np.float32), np.array([0.2, -0.1, 0.0], np.float32)
+
+    def box(xy, height):
+        pos = np.array([*xy, 0.1 + hh + height], np.float32)
+        drift = drift_box(np, cfg, pos, hh, pad, pad_vel, r)
+        lo, hi = bounds(np, cfg, dt, pos, cfg.alphas(), (4.0, 4.0), 3.0, hh, 1.0, drift=drift)
+        return lo[:2], hi[:2]
+
+    lo, hi = box((0.05, 0.0), cfg.drift_zone / 2)  # about to touch down: the pad's velocity ± the drift
+    assert np.allclose(lo, pad_vel[:2] - cfg.landing_drift) and np.allclose(hi, pad_vel[:2] + cfg.landing_drift)
+    for xy, height in (((0.05, 0.0), cfg.drift_zone + 0.05), ((r + cfg.approach_ramp + 0.05, 0.0), 0.02)):
+        lo, hi = box(xy, height)  # higher up, or away from the pad: the speed limit only
+        assert np.allclose(lo, -1.0) and np.allclose(hi, 1.0)

@@ -109,7 +109,7 @@ class LandingEnv:
         sc = self.scenario
         solids, drones = sense(self.world, s, self.world.geometry(s), sc.sensing.k_obstacles, sc.sensing.k_drones)
         return filter_velocity(jnp, self.safety, self.limits, self.world.drone_pos(s), action, solids, drones,
-                               u_ref=self.world.ref_vel(s), alpha=alpha, pad=s.pad_pos,
+                               u_ref=self.world.ref_vel(s), alpha=alpha, pad=s.pad_pos, pad_vel=s.pad_vel,
                                turn=escape_turn(jnp, self.safety, jnp.broadcast_to(s.step[:, None], s.status.shape),
                                                sc.policy_hz))
 

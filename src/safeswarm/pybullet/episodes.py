@@ -136,7 +136,7 @@ class PybulletEpisodes:
         metrics = episode_metrics(s, self.sc.policy_hz, self.sc.pads.radius)
         return s, (terminated | truncated) & active, metrics, w.drone_vel(s), self._perceive(s)
 
-    def _filter(self, u, alpha, solids, drones, pos, u_ref, pad, step):
+    def _filter(self, u, alpha, solids, drones, pos, u_ref, pad, pad_vel, step):
         shape = u.shape[:-1]
         if self.safety is None:
             return u, np.zeros(shape, bool), np.zeros(shape), np.zeros(shape, bool)
@@ -147,7 +147,7 @@ class PybulletEpisodes:
             alpha = alpha_from_logits(np, self.safety, alpha)
         f = filter_velocity(np, self.safety, self.env.limits, np.asarray(pos), u.astype(np.float32),
                             np_sensed(solids), np_sensed(drones), u_ref=np.asarray(u_ref), alpha=alpha,
-                            pad=np.asarray(pad),
+                            pad=np.asarray(pad), pad_vel=np.asarray(pad_vel),
                             turn=escape_turn(np, self.safety, np.broadcast_to(np.asarray(step)[:, None], shape),
                                              self.sc.policy_hz))
         return f.u, f.changed, f.correction, f.slack_event
@@ -210,7 +210,8 @@ class PybulletEpisodes:
             moving = bool(np.any(pad_vel)) or crowd_pos.shape[1] > 0
             u, alpha = self.policy(rngs, np.asarray(obs))
             u = np.broadcast_to(np.asarray(u, np.float64), obs.shape[:-1] + (3,))
-            u, changed, correction, slack_event = self._filter(u, alpha, solids, drones, pos, u_ref, pad_pos, step)
+            u, changed, correction, slack_event = self._filter(u, alpha, solids, drones, pos, u_ref, pad_pos, pad_vel,
+                                                               step)
             flying = (np.asarray(status) == FLYING) & active[:, None]
             if sc.sensing.action_latency:
                 cmd, s1 = self._begin(s, np.asarray(u))

@@ -88,6 +88,15 @@ class SafetyConfig:
     descent reached the pad faster than the touchdown speed allows (`descent_cap`)."""
     landing_zone: float = 0.3
     """m above the pad's top where the landing speed holds."""
+    landing_drift: float = 0.25
+    """m/s, the fastest a drone is asked to move sideways relative to its pad (per axis) within
+    `drift_zone` above the pad's top, over or near it (0: no limit). Touchdown counts only at
+    most `Landing.touchdown_speed` relative to the pad, sideways too: the shipped `crowd` policy
+    wobbles over its pad and touched down 0.3-0.8 m/s sideways (9 drone-pad crashes in 200
+    episodes of seed 7; 3 with this limit). Higher above the pad it cut the policy's last
+    centring moves: at 30 cm, 0.3 m/s, `static` precision went from 1.64 to 2.39 cm."""
+    drift_zone: float = 0.05
+    """m above the pad's top where `landing_drift` holds."""
     escape_gain: float = 1.0
     """How much of a command pressing into a solid within `escape_band` of its safety radius is
     turned along the solid's side (0: none) — the way out of the barrier's deadlock."""
@@ -268,12 +277,25 @@ def descent_cap(xp, cfg: SafetyConfig, pos, drone_half_height: float, max_speed:
     return xp.where(near, xp.minimum(cap, cfg.landing_speed), cap)
 
 
+def drift_box(xp, cfg: SafetyConfig, pos, drone_half_height: float, pad, pad_vel, pad_radius: float):
+    """lo, hi (..., 2): the horizontal commands allowed just above the own pad (its velocity
+    pad_vel (..., 3) ± `landing_drift`, within `drift_zone` of its top and its approach ramp),
+    and no bound (±1000 m/s) elsewhere."""
+    dist = xp.sqrt(xp.sum((pos[..., :2] - pad[..., :2]) ** 2, axis=-1))
+    height = pos[..., 2] - drone_half_height - pad[..., 2]
+    near = ((dist < pad_radius + cfg.approach_ramp) & (height < cfg.drift_zone))[..., None]
+    big = np.float32(1e3)
+    return (xp.where(near, pad_vel[..., :2] - cfg.landing_drift, -big),
+            xp.where(near, pad_vel[..., :2] + cfg.landing_drift, big))
+
+
 def bounds(xp, cfg: SafetyConfig, dt: float, pos, alpha, half_size, ceiling: float, drone_half_height: float,
-           max_speed: float, u_ref=None, max_accel: float | None = None, floor=None, descent=None):
+           max_speed: float, u_ref=None, max_accel: float | None = None, floor=None, descent=None, drift=None):
     """The speed box tightened by the walls, the floor and the ceiling, and, given the reference
     velocity and its slew limit, by what the drone can reach within the step: lo, hi (..., 3).
     floor (...,): the lowest the drone's bottom may go (`floor_height`; default the floor margin);
-    descent (...,): the fastest it may descend (`descent_cap`; default the speed limit)."""
+    descent (...,): the fastest it may descend (`descent_cap`; default the speed limit);
+    drift: the horizontal box near touchdown (`drift_box`; default none)."""
     gamma = xp.minimum(alpha[..., STATIC:STATIC + 1] * dt, 1.0)
     m = cfg.margin
     low = np.array([-half_size[0] + m, -half_size[1] + m, drone_half_height + m], np.float32)
@@ -288,6 +310,9 @@ def bounds(xp, cfg: SafetyConfig, dt: float, pos, alpha, half_size, ceiling: flo
     lo, hi = xp.maximum(lo, -max_speed), xp.minimum(hi, max_speed)
     if descent is not None:
         lo = xp.concatenate([lo[..., :2], xp.maximum(lo[..., 2:], -descent[..., None])], axis=-1)
+    if drift is not None:
+        lo = xp.concatenate([xp.maximum(lo[..., :2], drift[0]), lo[..., 2:]], axis=-1)
+        hi = xp.concatenate([xp.minimum(hi[..., :2], drift[1]), hi[..., 2:]], axis=-1)
     if u_ref is not None and max_accel is not None:
         reach = max_accel * dt
         lo, hi = xp.maximum(lo, u_ref - reach), xp.minimum(hi, u_ref + reach)

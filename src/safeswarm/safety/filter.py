@@ -10,7 +10,8 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 
-from safeswarm.safety.barriers import (PEDESTRIAN, SafetyConfig, bounds, descent_cap, drone_rows, escape, floor_height,
+from safeswarm.safety.barriers import (PEDESTRIAN, SafetyConfig, bounds, descent_cap, drift_box, drone_rows, escape,
+                                       floor_height,
                                        solid_rows)
 from safeswarm.safety.qp import solve, solve_sparse
 
@@ -61,7 +62,7 @@ class Filtered(NamedTuple):
 
 
 def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: Sensed, drones: Sensed,
-                    u_ref=None, alpha=None, differentiable: bool = False, pad=None, turn=None) -> Filtered:
+                    u_ref=None, alpha=None, differentiable: bool = False, pad=None, turn=None, pad_vel=None) -> Filtered:
     """The command closest to `u_nominal` (..., 3) that keeps every barrier.
 
     u_ref (..., 3): the drone's reference velocity now (the command it is slewing toward
@@ -70,7 +71,9 @@ def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: 
     instead of flown into. pad (..., 3): the drone's own pad's top centre, for the landing-aware
     floor and the landing speed limit (without it the floor is the floor margin everywhere).
     alpha (..., 3) overrides the configured class-K gains (BarrierNet). turn (...,): the deadlock
-    escape's sense, `escape_turn` of the episode's step (default counter-clockwise).
+    escape's sense, `escape_turn` of the episode's step (default counter-clockwise). pad_vel
+    (..., 3): the own pad's velocity, for the sideways limit at touchdown (`drift_box`; without
+    it, no such limit).
     `differentiable` solves every problem of the batch (JAX can then differentiate through it)
     instead of only those whose nominal command breaks a barrier (same answers, faster).
     """
@@ -83,7 +86,9 @@ def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: 
     floor = floor_height(xp, cfg, pos, lim.drone_radius, pad, lim.pad_radius, lim.crowd_top)
     lo, hi = bounds(xp, cfg, lim.dt, pos, alpha, lim.half_size, lim.ceiling, lim.drone_half_height, lim.max_speed,
                     u_ref, lim.max_accel, floor,
-                    descent_cap(xp, cfg, pos, lim.drone_half_height, lim.max_speed, pad, lim.pad_radius))
+                    descent_cap(xp, cfg, pos, lim.drone_half_height, lim.max_speed, pad, lim.pad_radius),
+                    None if pad_vel is None or cfg.landing_drift <= 0 else
+                    drift_box(xp, cfg, pos, lim.drone_half_height, pad, pad_vel, lim.pad_radius))
     a = xp.concatenate([sa, da], axis=-2)
     b = xp.concatenate([sb, db], axis=-1)
     valid = xp.concatenate([sm, dm], axis=-1)
