@@ -44,6 +44,10 @@ def _convert(path: str, value: Any, hint: Any) -> Any:
         if isinstance(value, bool) or not isinstance(value, int):
             raise SafeSwarmError(f"{path}: expected an integer (got {value!r})")
         return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise SafeSwarmError(f"{path}: expected true or false (got {value!r})")
+        return value
     if hint is str:
         if not isinstance(value, str):
             raise SafeSwarmError(f"{path}: expected a string (got {value!r})")
