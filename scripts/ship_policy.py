@@ -5,7 +5,7 @@
 Copies the run's policy files and training log into src/safeswarm/pretrained/NAME/, evaluates
 the policy on held-out episodes (evaluation seed 0: a stream training never draws from) with
 the safety filter the run trained with, and writes origin.json: the command that trained it,
-the code revision, and the measured figures.
+the code revision that measured it (and, if given, the one that trained it), and the figures.
 """
 
 from __future__ import annotations
@@ -26,6 +26,8 @@ def main() -> int:
     ap.add_argument("name")
     ap.add_argument("--command", required=True, help="the exact command that trained the run")
     ap.add_argument("--episodes", type=int, default=1000)
+    ap.add_argument("--trained-revision", help="the code revision the run was trained with, where it is not "
+                                               "the one shipping it (default: the same)")
     args = ap.parse_args()
     configure_jax()
     from safeswarm.env.landing_env import LandingEnv
@@ -50,7 +52,8 @@ def main() -> int:
     summary = summarize(run_episodes(env, load_policy(target, env), args.episodes, seed=0), 0)
     print(format_table(summary))
     revision = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
-    origin = {"name": args.name, "command": args.command, "revision": revision, "scenario": sc.name,
+    origin = {"name": args.name, "command": args.command, "revision": revision,
+              **({"trained_revision": args.trained_revision} if args.trained_revision else {}), "scenario": sc.name,
               "safety": "cbf" if config["safety"] else "none",
               "evaluation": {"command": f"safeswarm eval --policy pretrained:{args.name} --scenario {sc.name} "
                                         f"--episodes {args.episodes} --seed 0",
