@@ -28,7 +28,10 @@ come down onto the pad's top (the bound sits `touchdown_depth` under it, so touc
 finite time), away from it its bottom keeps `approach_clearance` above the pad's
 top (and the floor margin above the floor), with a linear ramp of `approach_ramp` between, so a
 drone cannot glide at pad height into its own pad's side; z_min is taken at the drone's
-position now (the ramp's horizontal slope is not a row of the QP).
+position now (the ramp's horizontal slope is not a row of the QP). With pedestrians in the
+scenario, the floor away from the own pad is above their heads and comes down to the pad in a
+funnel (the crowd floor); just above its pad a drone's sideways command stays within its pad's
+velocity ± `landing_drift` (no sideways touchdowns).
 
 γ = α·dt with α the class-K gain in 1/s, per kind of constraint; with BarrierNet the policy
 chooses α in [α_min, α_max] (`alpha_from_logits`). The margin covers the controller's tracking
