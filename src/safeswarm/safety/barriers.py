@@ -274,19 +274,22 @@ def descent_cap(xp, cfg: SafetyConfig, pos, drone_half_height: float, max_speed:
     cap = xp.full(pos.shape[:-1], max_speed, dtype=pos.dtype)
     if pad is None:
         return cap
+    near = _just_above_pad(xp, cfg, pos, drone_half_height, pad, pad_radius, cfg.landing_zone)
+    return xp.where(near, xp.minimum(cap, cfg.landing_speed), cap)
+
+
+def _just_above_pad(xp, cfg: SafetyConfig, pos, drone_half_height: float, pad, pad_radius: float, zone: float):
+    """(...,) the drone is over its pad or the pad's approach ramp, its bottom within `zone` of the top."""
     dist = xp.sqrt(xp.sum((pos[..., :2] - pad[..., :2]) ** 2, axis=-1))
     height = pos[..., 2] - drone_half_height - pad[..., 2]
-    near = (dist < pad_radius + cfg.approach_ramp) & (height < cfg.landing_zone)
-    return xp.where(near, xp.minimum(cap, cfg.landing_speed), cap)
+    return (dist < pad_radius + cfg.approach_ramp) & (height < zone)
 
 
 def drift_box(xp, cfg: SafetyConfig, pos, drone_half_height: float, pad, pad_vel, pad_radius: float):
     """lo, hi (..., 2): the horizontal commands allowed just above the own pad (its velocity
     pad_vel (..., 3) ± `landing_drift`, within `drift_zone` of its top and its approach ramp),
     and no bound (±1000 m/s) elsewhere."""
-    dist = xp.sqrt(xp.sum((pos[..., :2] - pad[..., :2]) ** 2, axis=-1))
-    height = pos[..., 2] - drone_half_height - pad[..., 2]
-    near = ((dist < pad_radius + cfg.approach_ramp) & (height < cfg.drift_zone))[..., None]
+    near = _just_above_pad(xp, cfg, pos, drone_half_height, pad, pad_radius, cfg.drift_zone)[..., None]
     big = np.float32(1e3)
     return (xp.where(near, pad_vel[..., :2] - cfg.landing_drift, -big),
             xp.where(near, pad_vel[..., :2] + cfg.landing_drift, big))

@@ -21,6 +21,7 @@ from jax import Array
 from safeswarm.errors import SafeSwarmError
 from safeswarm.scenario.spec import Scenario
 from safeswarm.world.pads import MOTION_CODES
+from safeswarm.world.select import select_worlds
 
 CANDIDATES = 48
 TRIES = 4
@@ -206,9 +207,7 @@ def sample_layouts(keys: Array, sc: Scenario, tries: int = TRIES) -> Layout:
     def redraw(carry):
         t, layout = carry
         again = draw(jax.vmap(lambda k: jax.random.fold_in(k, t))(keys))
-        keep = layout.ok
-        pick = lambda old, new: jnp.where(keep.reshape(keep.shape + (1,) * (old.ndim - 1)), old, new)  # noqa: E731
-        return t + 1, jax.tree.map(pick, layout, again)
+        return t + 1, select_worlds(~layout.ok, again, layout)
 
     def incomplete(carry):
         t, layout = carry

@@ -25,6 +25,7 @@ from safeswarm.world.crowd import Crowd, crowd_step
 from safeswarm.world.drones import build_groups, physics_step, set_start, velocity_setpoint
 from safeswarm.world.layout import Layout, sample_layouts
 from safeswarm.world.pads import pad_motion
+from safeswarm.world.select import select_worlds
 
 FLYING, LANDED, CRASHED = 0, 1, 2
 # Collision kinds, as bits of WorldState.events.
@@ -76,23 +77,6 @@ class Geometry:
     drone_vec: Array  # (B, N, N, 3) other drone minus this one
     drone_vel: Array  # (B, N, N, 3) other drone's velocity minus this one's
     drone_valid: Array  # (B, N, N) False on the diagonal
-
-
-def select_worlds(done: Array, new, old):
-    """Per world, `new` where done (B,) else `old`, over any pytree whose leaves lead with B.
-
-    Leaves without the batch axis (counters, PRNG keys) keep their old value.
-    """
-    b = done.shape[0]
-
-    def pick(n, o):
-        if not hasattr(n, "ndim") or n.ndim == 0 or n.shape[0] != b:
-            return o
-        if jax.dtypes.issubdtype(n.dtype, jax.dtypes.prng_key):
-            return o
-        return jnp.where(done.reshape((-1,) + (1,) * (n.ndim - 1)), n, o)
-
-    return jax.tree.map(pick, new, old)
 
 
 def _strong(x):
