@@ -273,3 +273,52 @@ def test_just_above_its_pad_a_drone_is_asked_sideways_no_faster_than_the_landing
     for xy, height in (((0.05, 0.0), cfg.drift_zone + 0.05), ((r + cfg.approach_ramp + 0.05, 0.0), 0.02)):
         lo, hi = box(xy, height)  # higher up, or away from the pad: the speed limit only
         assert np.allclose(lo, -1.0) and np.allclose(hi, 1.0)
+
+
+# -- sides no drone can pass -----------------------------------------------------------------
+def test_closed_sides_point_at_walls_and_obstacles_closer_than_a_drone_can_pass():
+    from safeswarm.safety.sensing import closed_sides
+
+    half = np.array([3.0, 3.0], np.float32)
+    cyl = jnp.asarray([[[0.0, 2.7, 0.2, 2.0],     # 0.1 m from the wall y = 3
+                        [-2.0, 0.0, 0.2, 2.0],    # 0.2 m from cylinder 2
+                        [-1.4, 0.0, 0.2, 2.0],
+                        [1.0, -1.0, 0.2, 2.0]]])  # open all round
+    box = jnp.asarray([[[2.75, -2.0, 0.2, 0.3, 2.0]]])  # 0.05 m from the wall x = 3
+    c = np.asarray(closed_sides(cyl, box, half, between=0.37, wall=0.31))[0]
+    np.testing.assert_allclose(c[0], [0.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(c[1], [1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(c[2], [-1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(c[3], [0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(c[4], [1.0, 0.0], atol=1e-6)
+    # A gap wider than `between` is open.
+    assert np.all(np.asarray(closed_sides(cyl, box, half, between=0.15, wall=0.31))[0, 1:3] == 0)
+
+
+def test_on_the_closed_side_of_a_solid_the_escape_leads_away_from_it_whichever_the_swarms_sense():
+    from safeswarm.safety.barriers import escape
+
+    cfg = SafetyConfig()
+    r = 0.06
+    # The drone above-left of a solid whose closed side is up (a wall), just outside its
+    # safety radius, asked to fly right and up: into the wedge.
+    vec = np.array([[[0.12, -0.11, 0.0]]], np.float32)
+    mask = np.ones((1, 1), bool)
+    closed = np.array([[[0.0, 1.0]]], np.float32)
+    u = np.array([[1.0, 0.6, 0.0]], np.float32)
+    n = -vec[0, 0, :2] / np.linalg.norm(vec[0, 0, :2])
+    away = np.array([-n[1], n[0]])  # counter-clockwise: down-left, away from the wall
+    for turn in (1.0, -1.0):
+        out = escape(np, cfg, r, u, vec, mask, np.array([turn], np.float32), closed)
+        assert out[0, 1] < 0 < np.dot(out[0, :2], away), (turn, out)
+        np.testing.assert_allclose(out, escape(jnp, cfg, r, jnp.asarray(u), jnp.asarray(vec), jnp.asarray(mask),
+                                               jnp.asarray([turn]), jnp.asarray(closed)), atol=1e-6)
+    # Without the closed side, the swarm's sense decides, and clockwise leads into the wedge.
+    plain = escape(np, cfg, r, u, vec, mask, np.array([-1.0], np.float32))
+    assert np.dot(plain[0, :2], away) < 0
+    # On the open half of the solid (below it) the swarm's sense holds.
+    below = np.array([[[0.0, 0.16, 0.0]]], np.float32)
+    for turn in (1.0, -1.0):
+        a = escape(np, cfg, r, u, below, mask, np.array([turn], np.float32), closed)
+        b = escape(np, cfg, r, u, below, mask, np.array([turn], np.float32))
+        np.testing.assert_allclose(a, b)

@@ -98,8 +98,13 @@ class LandingEnv:
         """What each drone observes and what its filter senses: for engines and ground stations
         that run the policy and the filter themselves."""
         g = self.world.geometry(s)
-        solids, drones = sense(self.world, s, g, self.scenario.sensing.k_obstacles, self.scenario.sensing.k_drones)
+        solids, drones = self._sense(s, g)
         return self.observe(s, g, s.status == FLYING), solids, drones
+
+    def _sense(self, s: WorldState, g) -> tuple[Sensed, Sensed]:
+        sc = self.scenario
+        margin = (self.safety or SafetyConfig()).margin
+        return sense(self.world, s, g, sc.sensing.k_obstacles, sc.sensing.k_drones, margin)
 
     def _filter(self, s: WorldState, action: Array, alpha: Array | None) -> Filtered:
         if self.safety is None:
@@ -107,7 +112,7 @@ class LandingEnv:
             return Filtered(u=action, changed=zero > 0, correction=zero, infeasible=zero > 0, slack=zero,
                             slack_event=zero > 0)
         sc = self.scenario
-        solids, drones = sense(self.world, s, self.world.geometry(s), sc.sensing.k_obstacles, sc.sensing.k_drones)
+        solids, drones = self._sense(s, self.world.geometry(s))
         return filter_velocity(jnp, self.safety, self.limits, self.world.drone_pos(s), action, solids, drones,
                                u_ref=self.world.ref_vel(s), alpha=alpha, pad=s.pad_pos, pad_vel=s.pad_vel,
                                turn=escape_turn(jnp, self.safety, jnp.broadcast_to(s.step[:, None], s.status.shape),

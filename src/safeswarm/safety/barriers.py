@@ -111,6 +111,11 @@ class SafetyConfig:
     command's own slide along a flat side (a diagonal command into a box face: the drone stays
     put to the time limit); after at most this long it is turned the way it leans. 0: always
     counter-clockwise."""
+    escape_around: bool = True
+    """Around a static obstacle that stands closer to a wall or to another obstacle than a drone
+    can pass (`closed_sides`), on its half facing that side, the escape turns the way that leads
+    away from it, whatever `escape_flip` says: the other way ends wedged between the two, where
+    the barriers hold the drone still to the time limit."""
     crowd_floor: bool = True
     """In a scenario with pedestrians, keep the drone above their heads except over its own pad."""
     crowd_clearance: float = 0.1
@@ -201,7 +206,7 @@ def escape_turn(xp, cfg: SafetyConfig, step, policy_hz: int):
     return xp.where((step // period) % 2 == 0, 1.0, -1.0).astype(np.float32)
 
 
-def escape(xp, cfg: SafetyConfig, radius: float, u, vec, mask, turn=None):
+def escape(xp, cfg: SafetyConfig, radius: float, u, vec, mask, turn=None, closed=None):
     """The command u (..., 3) with the part that presses into nearby solids or drones (vec
     (..., k, 3) closest point or other drone − drone, mask (..., k); `radius` their safety
     radius less the margin) turned along their sides.
@@ -218,7 +223,12 @@ def escape(xp, cfg: SafetyConfig, radius: float, u, vec, mask, turn=None):
     the sense, for the whole swarm at once. Where a command leans clockwise along a flat
     side, the push can cancel its slide and hold the drone still (seen at box faces), but
     leaving such commands unturned (lean over 0.5) did worse: 88.6 % of 500 `static` episodes
-    of seed 7 against 97.6 %, 64 drones timing out against 14 (pretrained:static)."""
+    of seed 7 against 97.6 %, 64 drones timing out against 14 (pretrained:static).
+    `closed` (..., k, 2), with `escape_around`: per solid, the direction of a side no drone can
+    pass (`closed_sides`; 0: none); on that side's half of such a solid the push goes the way
+    that leads away from it — counter-clockwise where the drone is on the solid's left of that
+    direction (seen from the solid), clockwise on its right — and a command sliding toward the
+    closed side is mirrored away from it; on the open half the swarm's sense holds."""
     if cfg.escape_gain <= 0:
         return u
     d_xy = vec[..., :2]
@@ -229,9 +239,21 @@ def escape(xp, cfg: SafetyConfig, radius: float, u, vec, mask, turn=None):
     u_xy = u[..., None, :2]
     press = xp.maximum(-xp.sum(n * u_xy, axis=-1), 0.0)
     t = xp.stack([-n[..., 1], n[..., 0]], axis=-1)  # counter-clockwise about the solid
-    if turn is not None:
-        t = t * turn[..., None, None]
-    push = xp.sum((cfg.escape_gain * near * press)[..., None] * t, axis=-2)
+    sense = xp.ones(near.shape, dtype=np.float32) if turn is None else xp.broadcast_to(turn[..., None], near.shape)
+    weight = cfg.escape_gain * near * press
+    if closed is not None and cfg.escape_around:
+        # Only on the closed side's half of the solid: there the two senses part at the closed
+        # side, while on the open half they would meet, opposite it, and hold the drone there.
+        side = closed[..., 0] * n[..., 1] - closed[..., 1] * n[..., 0]  # closed × n
+        wedge = (xp.sum(closed * closed, axis=-1) > 0.25) & (xp.sum(n * closed, axis=-1) > 0)
+        sense = xp.where(wedge & (xp.abs(side) > 1e-6), xp.sign(side), sense)
+        # There the command's own slide toward the closed side is turned round too: it presses
+        # the drone into the wedge (the wall or the other solid takes the rest of it), and a
+        # push in proportion to the pressing alone did not outweigh it.
+        along = xp.sum(u_xy * t * sense[..., None], axis=-1)
+        weight = weight + 2.0 * near * wedge * xp.maximum(-along, 0.0)
+    t = t * sense[..., None]
+    push = xp.sum(weight[..., None] * t, axis=-2)
     return xp.concatenate([u[..., :2] + push, u[..., 2:]], axis=-1)
 
 

@@ -50,6 +50,7 @@ class Sensed(NamedTuple):
     vel: Any  # (..., k, 3) their velocity, world frame
     tag: Any  # (..., k) solids: STATIC or PEDESTRIAN; drones: still flying
     mask: Any  # (..., k) the slot holds a neighbour
+    closed: Any = None  # (..., k, 2) solids: direction of a side no drone can pass (`closed_sides`), or 0
 
 
 class Filtered(NamedTuple):
@@ -95,7 +96,7 @@ def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: 
     # The nominal command is first brought within the speed limit and the step's reach, as the
     # world's slew would do anyway; everything after that is the QP's, and nothing clips its answer.
     u_asked = xp.clip(u_nominal, -lim.max_speed, lim.max_speed)
-    u_nom = escape(xp, cfg, lim.drone_radius, u_asked, solids.vec, solids.mask, turn)
+    u_nom = escape(xp, cfg, lim.drone_radius, u_asked, solids.vec, solids.mask, turn, solids.closed)
     u_nom = escape(xp, cfg, 2 * lim.drone_radius, u_nom, drones.vec, drones.mask, turn)
     u_nom = xp.clip(u_nom, -lim.max_speed, lim.max_speed)
     if u_ref is not None:

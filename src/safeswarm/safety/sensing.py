@@ -1,30 +1,73 @@
 """What the filter of each drone in the JAX world senses: its k nearest solids and drones.
 
 The same k nearest as the drone's observation (`env.observation.nearest`), from the same
-geometry, plus two facts the observation does not carry: whether a solid is a pedestrian (its
-class-K gain differs) and whether a neighbouring drone still flies (then it shares the work).
+geometry, plus facts the observation does not carry: whether a solid is a pedestrian (its
+class-K gain differs), which of its sides no drone can pass (`closed_sides`), and whether a
+neighbouring drone still flies (then it shares the work).
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jax import Array
 
 from safeswarm.env.observation import nearest
 from safeswarm.safety.barriers import PEDESTRIAN, STATIC
 from safeswarm.safety.filter import Sensed
 from safeswarm.world.world import FLYING, Geometry, World, WorldState
 
+PASSAGE_SLACK = 0.05
+"""m a gap must have beyond a drone's safety width to count as a way through: the drone slides
+along curved sides with some lag."""
 
-def sense(world: World, s: WorldState, g: Geometry, k_obstacles: int, k_drones: int) -> tuple[Sensed, Sensed]:
+
+def closed_sides(cyl: Array, box: Array, half, between: float, wall: float) -> Array:
+    """(B, C+Q, 2) for the static obstacles (cylinders (B, C, 4), then axis-aligned boxes
+    (B, Q, 5)): the unit horizontal direction of what each stands closer to than a drone can
+    pass — another obstacle nearer than `between`, a wall nearer than `wall` (summed when
+    several); 0 where every side is open."""
+    centre = jnp.concatenate([cyl[..., :2], box[..., :2]], 1)
+    ext = jnp.concatenate([jnp.zeros_like(cyl[..., :2]), box[..., 2:4]], 1)  # half extents
+    rad = jnp.concatenate([cyl[..., 2], jnp.zeros_like(box[..., 0])], 1)
+    d = centre[:, None, :, :] - centre[:, :, None, :]  # (B, S, S, 2) from obstacle i to j
+    sep = jnp.maximum(jnp.abs(d) - ext[:, :, None] - ext[:, None], 0.0) * jnp.sign(d)
+    sep_len = jnp.linalg.norm(sep, axis=-1)
+    gap = sep_len - rad[:, :, None] - rad[:, None]
+    # Footprints that overlap have no separating vector: the centres' direction stands in.
+    way = jnp.where((sep_len > 1e-6)[..., None], sep, d)
+    way = way / jnp.maximum(jnp.linalg.norm(way, axis=-1), 1e-6)[..., None]
+    s = centre.shape[1]
+    shut = (gap < between) & ~jnp.eye(s, dtype=bool)
+    toward = jnp.sum(shut[..., None] * way, axis=2)
+    half = jnp.asarray(half, centre.dtype)
+    reach = ext + rad[..., None]
+    toward = (toward + (half - (centre + reach) < wall).astype(centre.dtype)
+              - (centre - reach + half < wall).astype(centre.dtype))
+    length = jnp.linalg.norm(toward, axis=-1, keepdims=True)
+    return jnp.where(length > 1e-6, toward / jnp.maximum(length, 1e-6), 0.0)
+
+
+def sense(world: World, s: WorldState, g: Geometry, k_obstacles: int, k_drones: int,
+          margin: float) -> tuple[Sensed, Sensed]:
+    """`margin`: the filter's safety margin (`SafetyConfig.margin`), which sets how wide a gap a
+    drone can pass."""
     b, n, m = g.obstacle_valid.shape
     kind = jnp.where(world.solid_is_pedestrian, PEDESTRIAN, STATIC).astype(jnp.float32)
-    feats = jnp.concatenate([g.obstacle_vel, jnp.broadcast_to(kind[:, None], (b, n, m, 1))], -1)
+    r = world.scenario.drones.radius
+    closed = closed_sides(s.layout.cyl, s.layout.box, world.half, 2 * (r + margin) + PASSAGE_SLACK,
+                          r + 2 * margin + PASSAGE_SLACK)
+    # Pedestrians and pads: never closed (they move, or a drone flies over them).
+    closed = jnp.concatenate([closed, jnp.zeros((b, m - closed.shape[1], 2), closed.dtype)], 1)
+    feats = jnp.concatenate([g.obstacle_vel, jnp.broadcast_to(kind[:, None], (b, n, m, 1)),
+                             jnp.broadcast_to(closed[:, None], (b, n, m, 2))], -1)
     rows = nearest(g.obstacle_vec, feats, g.obstacle_valid, k_obstacles)
-    solids = Sensed(vec=rows[..., :3], vel=rows[..., 3:6], tag=rows[..., 6].astype(jnp.int32), mask=rows[..., 7] > 0)
+    solids = Sensed(vec=rows[..., :3], vel=rows[..., 3:6], tag=rows[..., 6].astype(jnp.int32), mask=rows[..., 9] > 0,
+                    closed=rows[..., 7:9])
 
     vel = world.drone_vel(s)
     other_vel = g.drone_vel + vel[:, :, None]
     flying = jnp.broadcast_to((s.status == FLYING)[:, None, :, None], (b, n, n, 1)).astype(jnp.float32)
     rows = nearest(g.drone_vec, jnp.concatenate([other_vel, flying], -1), g.drone_valid, k_drones)
-    drones = Sensed(vec=rows[..., :3], vel=rows[..., 3:6], tag=rows[..., 6] > 0, mask=rows[..., 7] > 0)
+    drones = Sensed(vec=rows[..., :3], vel=rows[..., 3:6], tag=rows[..., 6] > 0, mask=rows[..., 7] > 0,
+                    closed=jnp.zeros(rows.shape[:-1] + (2,), rows.dtype))
     return solids, drones
