@@ -82,11 +82,23 @@ def test_train_plan_retrains_each_shipped_policy_once_in_dependency_order(tmp_pa
             start = Path(argv[argv.index("--init-actor") + 1])
             assert start in outs[: outs.index(step.out)]
     by_out = {s.out: list(s.argv) for s in steps}
-    static = by_out[folders["static"]]
-    assert static[static.index("--init-actor") + 1] == str(folders["single"])
+    start = lambda argv: Path(argv[argv.index("--init-actor") + 1])
+    # `static` is a first run from `single` fine-tuned with a sharper precision bonus; `moving`
+    # and `crowd` start from that first run (which is trained once), as the shipped ones did.
+    def lineage(out):  # the run, the run it started from, and so on back to the first
+        runs = [out]
+        while "--init-actor" in by_out[runs[-1]]:
+            runs.append(start(by_out[runs[-1]]))
+        return runs
+
+    scenario = lambda out: by_out[out][by_out[out].index("--scenario") + 1]
+    assert "reward.precision_scale=0.02" in by_out[folders["static"]]
+    base = start(by_out[folders["static"]])
+    assert lineage(folders["static"]) == [folders["static"], base, folders["single"]] and scenario(base) == "static"
     for name in ("moving", "crowd"):
-        argv = by_out[folders[name]]
-        assert argv[argv.index("--init-actor") + 1] == str(folders["static"])
+        chain = lineage(folders[name])
+        assert chain[-2:] == [base, folders["single"]]
+        assert all(scenario(o) == name for o in chain[:-2])
     ppo = by_out[folders["ppo"]]
     assert ppo[ppo.index("--safety") + 1] == "none" and ppo[ppo.index("--algo") + 1] == "ppo"
     uncapped, _ = plan(["single"], tmp_path)

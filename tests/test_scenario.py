@@ -52,6 +52,20 @@ def test_bad_fields_name_the_field(data, message):
         from_dict(Scenario, data).validate()
 
 
+def test_set_changes_one_field_by_its_path_and_checks_it_as_a_file_would():
+    from safeswarm.scenario import with_fields
+
+    sc = with_fields(load("static"), ["reward.precision_scale=0.02", "drones.start_height=[1.1, 1.4]"])
+    assert sc.reward.precision_scale == 0.02 and sc.drones.start_height == (1.1, 1.4)
+    assert sc.name == "static" and sc.reward.lam == load("static").reward.lam  # the rest untouched
+    for bad, message in ((["reward.precision_scle=1"], "no field 'reward.precision_scle'; known there: .*precision_scale"),
+                         (["reward.precision_scale=-1"], "reward.precision_scale: must be > 0"),
+                         (["reward.lam.x=1"], "not a group of fields"),
+                         (["reward.lam"], "expected FIELD=VALUE")):
+        with pytest.raises(SafeSwarmError, match=message):
+            with_fields(load("static"), bad)
+
+
 def test_arena_too_small_is_refused():
     sc = from_dict(Scenario, {"arena": {"size": [2.0, 2.0]}}).validate()
     with pytest.raises(SafeSwarmError, match="arena too small to place everything"):
@@ -96,6 +110,8 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["train", "--scenario", "single", "--init-actor", str(tmp_path / "nope"), "--out", str(run)]) == 2
     assert "no policy.json" in capsys.readouterr().err and not run.exists()  # nothing left behind
+    assert main(["train", "--scenario", "single", "--set", "reward.bonus=1", "--out", str(run)]) == 2
+    assert "--set reward.bonus: no field" in capsys.readouterr().err and not run.exists()
 
 
 def test_record_writes_a_recording_and_its_pictures(tmp_path):

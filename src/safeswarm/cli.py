@@ -266,12 +266,12 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from safeswarm.scenario import load
+    from safeswarm.scenario import load, with_fields
     from safeswarm.train.config import TrainConfig, train_variant
     from safeswarm.train.run import train
     from safeswarm.world.layout import check_feasible
 
-    sc, safety = train_variant(load(args.scenario), args.algo, args.safety)
+    sc, safety = train_variant(with_fields(load(args.scenario), args.set), args.algo, args.safety)
     check_feasible(sc)
     cfg = TrainConfig(algo=args.algo, seed=args.seed)
     overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "epochs", "minibatches",
@@ -450,6 +450,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "steps) (default: mappo)")
     tr.add_argument("--safety", choices=["cbf", "none"],
                     help="safety layer between policy and drone (default: cbf; none for --algo marlander)")
+    tr.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="change one scenario field for this run, by its path in `safeswarm scenario show` "
+                         "(e.g. reward.precision_scale=0.02; repeatable); the run's config.json records the result")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--out", help="run folder (default: runs/SCENARIO-ALGO-SAFETY-sSEED)")
     tr.add_argument("--worlds", type=_positive_int, help="environments at once (default: 1024)")

@@ -6,10 +6,10 @@ from pathlib import Path
 
 from safeswarm.errors import SafeSwarmError
 from safeswarm.scenario.builtins import BUILTINS
-from safeswarm.scenario.io import from_dict, load_yaml, to_dict
+from safeswarm.scenario.io import from_dict, load_yaml, to_dict, with_fields
 from safeswarm.scenario.spec import Scenario
 
-__all__ = ["Scenario", "load", "from_dict", "to_dict", "BUILTINS"]
+__all__ = ["Scenario", "load", "from_dict", "to_dict", "with_fields", "BUILTINS"]
 
 
 def load(name_or_path: str | Path) -> Scenario:

@@ -102,3 +102,27 @@ def load_yaml(path: str | Path) -> Scenario:
     if isinstance(data, dict) and "name" not in data:
         data = {"name": path.stem, **data}
     return from_dict(Scenario, data).validate()
+
+
+def with_fields(sc: Scenario, assignments: list[str]) -> Scenario:
+    """`sc` with fields set by `FIELD=VALUE` strings (dotted paths, YAML values), e.g.
+    `reward.precision_scale=0.02`: a variant of a built-in without a file of its own. The result
+    is checked as a YAML file would be."""
+    data = to_dict(sc)
+    for text in assignments:
+        key, sep, value = text.partition("=")
+        if not sep or not key:
+            raise SafeSwarmError(f"--set {text!r}: expected FIELD=VALUE, e.g. reward.precision_scale=0.02")
+        parts = key.split(".")
+        node = data
+        for i, part in enumerate(parts):
+            if not isinstance(node, dict) or part not in node:
+                known = ", ".join(sorted(node)) if isinstance(node, dict) else "none (not a group of fields)"
+                raise SafeSwarmError(f"--set {key}: no field {'.'.join(parts[:i + 1])!r}; known there: {known}")
+            if i < len(parts) - 1:
+                node = node[part]
+        try:
+            node[parts[-1]] = yaml.safe_load(value)
+        except yaml.YAMLError as e:
+            raise SafeSwarmError(f"--set {key}: value {value!r} is not YAML ({e.problem})") from None
+    return from_dict(Scenario, data).validate()
