@@ -16,6 +16,7 @@ import pytest
 
 from helpers import fixed, place_drone
 from safeswarm.env.landing_env import LandingEnv
+from safeswarm.env.observation import ObsLayout
 from safeswarm.safety import SafetyConfig
 from safeswarm.scenario.spec import Arena, Sensing
 from safeswarm.world.world import DRONE, FLYING, LANDED, OBSTACLE, PEDESTRIAN
@@ -161,7 +162,7 @@ def test_among_pedestrians_a_drone_is_kept_above_their_heads_until_it_is_over_it
 WEDGE_CYLINDER = (0.0, 2.68, 0.2, 2.0)  # 0.12 m from the wall at y = 3: no drone passes there
 
 
-def _pursue(env, escape_around: bool, start, pad, seconds: float = 16.0):
+def _pursue(escape_around: bool, start, pad, seconds: float = 16.0):
     """One drone flying at its pad from `start` with the cylinder on the way; the world state at
     the end. The command is a pursuit that also leans toward the wall while far from the pad,
     as the learned policy's did where it was caught in such wedges (`static`, 2026-12-17): a
@@ -170,24 +171,22 @@ def _pursue(env, escape_around: bool, start, pad, seconds: float = 16.0):
                arena=Arena(size=(6.0, 6.0), ceiling=3.0), time_limit=seconds + 5)
     env = LandingEnv(sc, 1, SafetyConfig(escape_around=escape_around))
     s, obs = env.reset(jax.random.key(0))
-    from safeswarm.env.observation import ObsLayout
-
     step = jax.jit(env.step_once)
     for _ in range(int(seconds * sc.policy_hz)):
         d = obs.local[..., ObsLayout.pad]
-        lean = 1.0 * jnp.clip(jnp.linalg.norm(d[..., :2], axis=-1) - 0.3, 0.0, 1.0)
+        lean = jnp.clip(jnp.linalg.norm(d[..., :2], axis=-1) - 0.3, 0.0, 1.0)
         u = jnp.clip(1.5 * d + lean[..., None] * jnp.asarray([0.0, 1.0, 0.0]), -sc.max_speed, sc.max_speed)
         s, obs, _, _, _ = step(s, u)
     return env, s
 
 
 @pytest.mark.parametrize("start, pad", [((-1.2, 2.75, 1.0), (1.2, 2.6)), ((1.3, 2.8, 1.0), (-1.1, 2.7))])
-def test_a_drone_wedged_between_an_obstacle_and_a_wall_goes_round_the_open_side(env, start, pad):
+def test_a_drone_wedged_between_an_obstacle_and_a_wall_goes_round_the_open_side(start, pad):
     # Along the wall the pursuit leads into the gap between the cylinder and the wall, narrower
     # than the drone's safety width: there the barriers hold it still for good, whichever way
     # the escape turns (it flips every 8 s). Told which side is closed, it goes round the other.
-    _, stuck = _pursue(env, False, start, pad)
+    _, stuck = _pursue(False, start, pad)
     assert int(stuck.status[0, 0]) == FLYING, "without the closed side the drone should be held in the wedge"
-    e, s = _pursue(env, True, start, pad)
+    e, s = _pursue(True, start, pad)
     assert int(s.status[0, 0]) == LANDED and events(s, 0) == 0, events(s, 0)
     assert float(s.touchdown_error[0, 0]) <= e.scenario.pads.radius
