@@ -57,9 +57,10 @@ def make_algo(cfg: TrainConfig, env: SingleDroneLanding):
                           num_minibatches=cfg.minibatches, gae_lambda=cfg.gae_lambda, clip_eps=cfg.clip,
                           vf_coef=cfg.value_coef, ent_coef=cfg.entropy,
                           agent_kwargs={"activation": "tanh", "hidden_layer_sizes": tuple(cfg.hidden)})
-    # rejax fixes TD3's actor and critic at 64 x 64: `hidden` does not apply.
+    # rejax fixes TD3's actor and critic at 64 x 64: `hidden` does not apply. Only the actor
+    # becomes our policy, so only it needs our tanh layers; the critic keeps rejax's default.
     return TD3.create(**common, num_envs=cfg.worlds, actor_kwargs={"activation": "tanh"},
-                      critic_kwargs={"activation": "tanh"}, num_epochs=max(1, cfg.epochs), batch_size=256,
+                      num_epochs=max(1, cfg.epochs), batch_size=256,
                       buffer_size=max(131_072, 4 * chunk), fill_buffer=min(8_192, 4 * chunk))
 
 
