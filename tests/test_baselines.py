@@ -59,7 +59,8 @@ def test_rejax_actor_converts_exactly_into_our_policy_format(tmp_path, kind):
         np.testing.assert_allclose(got_np[0], want, atol=1e-4)
 
 
-def test_our_policy_converts_back_into_rejax_ppo_and_starts_a_run_flying_as_it_did(tmp_path):
+@pytest.mark.parametrize("kind", ["td3", "ppo"])
+def test_our_policy_converts_back_into_rejax_and_starts_a_run_flying_as_it_did(tmp_path, kind):
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.policies import resolve
     from safeswarm.policies.learned import read_policy
@@ -67,7 +68,7 @@ def test_our_policy_converts_back_into_rejax_ppo_and_starts_a_run_flying_as_it_d
 
     sc = load("obstacles")
     env = SingleDroneLanding(sc, SafetyConfig())
-    cfg = TrainConfig(algo="ppo", worlds=4, rollout=8, minibatches=2, epochs=1).validate()
+    cfg = TrainConfig(algo=kind, worlds=4, rollout=8, minibatches=2, epochs=1).validate()
     algo = make_algo(cfg, env)
     fresh = init_state(algo, jax.random.key(0))
     ts = _perturbed(algo, fresh, jax.random.key(1))
@@ -79,13 +80,16 @@ def test_our_policy_converts_back_into_rejax_ppo_and_starts_a_run_flying_as_it_d
     back = from_policy_tree(algo, fresh, read_policy(tmp_path / "a", lenv)[0], env.env.obs_size)
     save_policy(tmp_path / "b", algo, back, sc, cfg, env.env.obs_size)
     np.testing.assert_allclose(resolve(str(tmp_path / "b"), lenv)(jax.random.key(0), obs.local), want, atol=1e-5)
+    if kind == "td3":  # TD3's target actor starts as the actor, as rejax starts it
+        jax.tree.map(np.testing.assert_array_equal, back.actor_target_params, back.actor_ts.params)
 
     # As a run's start (inputs the policy saw vary here, so nothing is masked): flies the same.
     started = start_actor_from(tmp_path / "a", algo, fresh, lenv, cfg)
     save_policy(tmp_path / "c", algo, started, sc, cfg, env.env.obs_size)
     np.testing.assert_allclose(resolve(str(tmp_path / "c"), lenv)(jax.random.key(0), obs.local), want, atol=1e-5)
-    with pytest.raises(SafeSwarmError, match="only PPO"):
-        start_actor_from(tmp_path / "a", algo, fresh, lenv, TrainConfig(algo="td3").validate())
+    other = "ppo" if kind == "td3" else "td3"
+    with pytest.raises(SafeSwarmError, match=f"its own learner.*this run: {other}, the policy: {kind}"):
+        start_actor_from(tmp_path / "a", algo, fresh, lenv, TrainConfig(algo=other).validate())
 
 
 def test_a_refused_start_policy_leaves_no_run_folder(tmp_path):
@@ -94,7 +98,7 @@ def test_a_refused_start_policy_leaves_no_run_folder(tmp_path):
 
     cfg = TrainConfig(algo="ppo", worlds=4, rollout=8, minibatches=2, epochs=1, updates=1,
                       init_actor=str(folder("static"))).validate()  # MAPPO's policy, not PPO's
-    with pytest.raises(SafeSwarmError, match="only PPO"):
+    with pytest.raises(SafeSwarmError, match="its own learner"):
         train_single_agent(load("obstacles"), cfg, SafetyConfig(), tmp_path / "run", progress=False)
     assert not (tmp_path / "run").exists()
 
@@ -135,6 +139,35 @@ def test_a_baseline_run_resumes_where_it_stopped_and_its_policy_flies(tmp_path):
     _, obs = env.reset(jax.random.key(0))
     act = resolve(str(tmp_path), env)(jax.random.key(1), obs.local)
     assert act.shape == (2, 4, 3) and bool(jnp.all(jnp.abs(act) <= sc.max_speed + 1e-6))
+
+
+def test_a_baseline_run_keeps_its_best_evaluated_policy_across_a_resume(tmp_path, monkeypatch):
+    """The run folder's policy is the best-scoring evaluation's, not the latest; the best score
+    lives in the checkpoint, so a resumed run compares against it. The evaluator is replaced by
+    a scripted one (its success by update) to make the ranking known in advance."""
+    from safeswarm.train import baselines, checkpoint
+
+    chunk = 4 * 8
+    script = {1: 0.25, 2: 0.75, 3: 0.5, 4: 0.875}
+
+    def fake_evaluator(*args, **kwargs):
+        return lambda ts: {"success_rate": script[int(ts.global_step) // chunk], "drone_success_rate": 0.0,
+                           "collision_rate": 0.0, "precision_cm": 2.0, "time_s": 3.0}
+
+    monkeypatch.setattr(baselines, "_evaluator", fake_evaluator)
+    sc = load("obstacles")
+    cfg = TrainConfig(algo="ppo", worlds=4, rollout=8, minibatches=2, epochs=1, updates=4, checkpoint_every=1).validate()
+    baselines.train_single_agent(sc, cfg, SafetyConfig(), tmp_path, progress=False, stop_after=2)
+    kept = checkpoint.read_meta(tmp_path, "policy")
+    assert kept["update"] == 2 and checkpoint.read_meta(tmp_path, "checkpoint")["best"]["update"] == 2
+    arrays = (tmp_path / kept["arrays"]).read_bytes()
+
+    baselines.train_single_agent(sc, cfg, SafetyConfig(), tmp_path, progress=False, stop_after=1)  # update 3: worse
+    assert checkpoint.read_meta(tmp_path, "checkpoint")["update"] == 3
+    assert checkpoint.read_meta(tmp_path, "policy") == kept and (tmp_path / kept["arrays"]).read_bytes() == arrays
+
+    baselines.train_single_agent(sc, cfg, SafetyConfig(), tmp_path, progress=False)  # update 4: better
+    assert checkpoint.read_meta(tmp_path, "policy")["update"] == 4
 
 
 def test_rejax_ppo_learns_to_land_one_drone_within_minutes(tmp_path):

@@ -8,8 +8,12 @@ a killed run resumes where it was), a metrics line per chunk, and the actor conv
 policy format, so `--policy RUN` flies it anywhere MAPPO's policies fly — in the fast
 simulator, in PyBullet, at the ground station, one copy per drone in a swarm.
 
-Each chunk's metrics come from our own evaluator on `eval_episodes` fresh episodes of the
-training scenario with the deterministic policy (rejax's own evaluation reports returns only).
+Each evaluated chunk's metrics come from our own evaluator on `EVAL_EPISODES` fresh episodes of
+the training scenario with the deterministic policy (rejax's own evaluation reports returns
+only). The run folder's policy is the best of those evaluations, not the latest: TD3 here
+learns to land and forgets it again within a run, and a run should end with what it found.
+The evaluator's episodes come from their own seed stream (the run's seed + 10,000), never the
+held-out stream (seed 0) that `safeswarm eval` and the shipped figures use.
 """
 
 from __future__ import annotations
@@ -107,46 +111,60 @@ def to_policy_tree(algo, ts, obs_size: int) -> tuple[dict, list[int], str]:
 
 
 def from_policy_tree(algo, ts, tree: dict, obs_size: int):
-    """`ts` with rejax PPO's actor and observation normaliser set to our policy tree: the
-    inverse of `to_policy_tree`. The close-up pad view, which ours reads raw, gets rejax's
-    normaliser at mean 0 and variance 1, so the first layer carries over unchanged."""
+    """`ts` with rejax's actor (PPO's, or TD3's and its target copy) and observation normaliser
+    set to our policy tree: the inverse of `to_policy_tree`. The close-up pad view, which ours
+    reads raw, gets rejax's normaliser at mean 0 and variance 1, so the first layer carries over
+    unchanged."""
     mlp = tree["actor"]["params"]["MLP_0"]
-    layers = [mlp[f"Dense_{i}"] for i in range(len(mlp))]
-    params = {"features": {f"Dense_{i}": dict(layer) for i, layer in enumerate(layers[:-1])},
-              "action_mean": dict(layers[-1]), "action_log_std": tree["actor"]["params"]["log_std"]}
+    layers = [dict(mlp[f"Dense_{i}"]) for i in range(len(mlp))]
+    td3 = "features" not in ts.actor_ts.params["params"]
+    if td3:
+        params = {f"Dense_{i}": layer for i, layer in enumerate(layers)}
+    else:
+        params = {"features": {f"Dense_{i}": layer for i, layer in enumerate(layers[:-1])},
+                  "action_mean": layers[-1], "action_log_std": tree["actor"]["params"]["log_std"]}
     stats = tree["obs_stats"]
     fine = ts.obs_rms_state.mean.shape[0] - obs_size
     # rejax divides by sqrt(var + 1e-8): a variance of 1 - 1e-8 makes that exactly 1.
     rms = ts.obs_rms_state.replace(mean=jnp.concatenate([stats.mean, jnp.zeros(fine)]),
                                    var=jnp.concatenate([stats.var, jnp.full(fine, 1.0 - 1e-8)]),
                                    count=jnp.asarray(stats.count, jnp.float32))
-    actor = ts.actor_ts.replace(params={"params": params})
-    return ts.replace(actor_ts=actor, obs_rms_state=rms)
+    ts = ts.replace(actor_ts=ts.actor_ts.replace(params={"params": params}), obs_rms_state=rms)
+    return ts.replace(actor_target_params={"params": params}) if td3 else ts
 
 
 def start_actor_from(folder: Path, algo, ts, env: LandingEnv, cfg: TrainConfig):
-    """rejax PPO's train state with the actor and normaliser of the PPO policy in `folder` (a
-    curriculum: e.g. `single`, then `obstacles`); the critic and the optimisers start afresh."""
+    """rejax's train state with the actor and normaliser of the policy in `folder`, trained by
+    the same learner (a curriculum: e.g. `single`, then `obstacles`); the critic, the
+    optimisers and (TD3's) replay buffer start afresh."""
     from safeswarm.policies.learned import read_policy
     from safeswarm.train.run import ignoring_unseen_inputs
 
     tree, meta = read_policy(folder, env)
-    if cfg.algo != "ppo" or meta.get("algo") != "ppo":
-        raise SafeSwarmError(f"init_actor {folder}: a single-agent run starts only PPO from a PPO policy "
+    if meta.get("algo") != cfg.algo:
+        raise SafeSwarmError(f"init_actor {folder}: a single-agent run starts from a policy of its own learner "
                              f"(this run: {cfg.algo}, the policy: {meta.get('algo')})")
-    if list(meta["hidden"]) != list(cfg.hidden):
+    hidden = list(cfg.hidden) if cfg.algo == "ppo" else [64, 64]  # rejax's TD3 actor is 64 x 64
+    if list(meta["hidden"]) != hidden:
         raise SafeSwarmError(f"init_actor {folder}: its actor has hidden {meta['hidden']}; "
-                             f"this run needs {list(cfg.hidden)}")
+                             f"this run needs {hidden}")
     return from_policy_tree(algo, ts, ignoring_unseen_inputs(tree), env.obs_size)
 
 
-def save_policy(out: Path, algo, ts, sc: Scenario, cfg: TrainConfig, obs_size: int) -> None:
+def save_policy(out: Path, algo, ts, sc: Scenario, cfg: TrainConfig, obs_size: int, extra: dict | None = None) -> None:
     tree, hidden, squash = to_policy_tree(algo, ts, obs_size)
     meta = {"kind": "policy", "scenario": sc.name, "obs_size": obs_size, "k_obstacles": sc.sensing.k_obstacles,
             "k_drones": sc.sensing.k_drones, "max_speed": sc.max_speed, "hidden": hidden, "barriernet": False,
             "algo": cfg.algo, "actor_input": ACTOR_INPUT, "squash": squash, "trained_with": "rejax",
-            "action_frame": cfg.action_frame}
+            "action_frame": cfg.action_frame, **(extra or {})}
     checkpoint.save(out, "policy", tree, meta)
+
+
+def score(m: dict) -> list[float]:
+    """How an evaluation ranks (greater is better): success, then fewer collisions, then precision."""
+    precision = m.get("precision_cm")
+    return [float(m["success_rate"]), -float(m["collision_rate"]),
+            -float(precision) if precision is not None else -1e9]  # no landing: worse than any
 
 
 def _evaluator(sc: Scenario, safety: SafetyConfig | None, cfg: TrainConfig, algo, ts, episodes: int, seed: int):
@@ -180,10 +198,10 @@ def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | No
     prepare_folder(sc, cfg, safety, out)
     log_path = out / "metrics.jsonl"
     history: list[dict] = []
-    start = 0
+    start, best = 0, None
     if (out / "checkpoint.json").exists():
         ts, meta = checkpoint.load(out, "checkpoint", ts)
-        start = int(meta["update"])
+        start, best = int(meta["update"]), meta.get("best")
         if log_path.exists():
             history = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()][:start]
         write_text_atomic(log_path, "".join(json.dumps(h) + "\n" for h in history))
@@ -212,8 +230,15 @@ def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | No
             bar.update(1)
             if last:
                 board.flush()
-                checkpoint.save(out, "checkpoint", ts, {"update": u + 1, "scenario": sc.name, "algo": cfg.algo})
-                save_policy(out, algo, ts, sc, cfg, env.env.obs_size)
+                # The policy before the checkpoint that records it: killed in between, the
+                # resumed run repeats this update exactly and writes the same policy again.
+                if best is None or score(m) > best["score"]:
+                    best = {"update": u + 1, "score": score(m)}
+                    save_policy(out, algo, ts, sc, cfg, env.env.obs_size,
+                                {"update": u + 1, "selected": f"best of the run's evaluations ({EVAL_EPISODES} "
+                                                              "episodes of the training scenario)"})
+                checkpoint.save(out, "checkpoint", ts, {"update": u + 1, "scenario": sc.name, "algo": cfg.algo,
+                                                        "best": best})
     bar.close()
     return history
 
@@ -224,6 +249,4 @@ def check_single_agent(sc: Scenario, cfg: TrainConfig) -> None:
                              f"{sc.name} has {sc.n_drones} (try --scenario obstacles)")
     if cfg.algo in SINGLE_AGENT and cfg.barriernet:
         raise SafeSwarmError(f"--algo {cfg.algo}: BarrierNet gains are MAPPO's")
-    if cfg.algo == "td3" and cfg.init_actor:
-        raise SafeSwarmError("--algo td3: --init-actor starts PPO runs only (TD3's actor is rejax's own 64 x 64)")
 
