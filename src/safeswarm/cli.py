@@ -295,7 +295,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         last = scored[-1]
         print(f"{out}: update {last['update']}, success {last['success_rate']:.1%}, "
               f"collisions {last['collision_rate']:.1%}")
-    print(f"policy: {out / 'policy.json'} (evaluate with --policy {out})")
+    kept = json.loads((out / "policy.json").read_text())
+    which = f", update {kept['update']}: {kept['selected']}" if "selected" in kept else ""
+    print(f"policy: {out / 'policy.json'}{which} (evaluate with --policy {out})")
     return 0
 
 
@@ -469,7 +471,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="XLA host devices sharing the worlds, data parallel (default: 1; 2 on a 2-core CPU "
                          "was 1.44x faster in `safeswarm bench train`)")
     tr.add_argument("--init-actor", help="start the actor from this policy (run folder or pretrained:NAME): "
-                                         "a curriculum, e.g. single, then static")
+                                         "a curriculum, e.g. single, then static; ppo and td3 start "
+                                         "from a policy of their own learner")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=cmd_train)
 
