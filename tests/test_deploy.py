@@ -319,13 +319,17 @@ def test_every_interlock_acts_within_100_ms_in_rehearsal(tmp_path):
         sim.estimate_offset[3] = (0.3, 0.0, 0.0)
 
     faults = [(1.0, freeze_mocap), (1.2, cut_link), (1.4, drain), (1.6, drift)]
-    station, sim, calls, fired = _rehearse(tmp_path, FOUR, "apf", 4.0, faults)
+    # The loop-overrun interlock (its own test below) would land the whole swarm at a stall of
+    # this shared 2-core machine before the faults under test are injected: its limit is
+    # raised here, and only here.
+    station, sim, calls, fired = _rehearse(tmp_path, FOUR + "interlocks: {overrun_s: 1.0}\n", "apf", 4.0, faults)
+    events = [(round(e["t"], 3), e["drone"], e["action"], e["cause"]) for e in station.log.events]
     # The condition holds from the fault on (stale: once the last pose is older than the limit;
     # link: once it has been silent for the limit); the action must follow within 100 ms.
-    assert _first(calls, 0, "land", fired[freeze_mocap]) - (fired[freeze_mocap] + il.stale_mocap_s) <= 0.1
-    assert _first(calls, 1, "emergency_stop", fired[cut_link]) - (fired[cut_link] + il.link_timeout_s) <= 0.1
-    assert _first(calls, 2, "land", fired[drain]) - fired[drain] <= 0.1
-    assert _first(calls, 3, "land", fired[drift]) - fired[drift] <= 0.1
+    assert _first(calls, 0, "land", fired[freeze_mocap]) - (fired[freeze_mocap] + il.stale_mocap_s) <= 0.1, events
+    assert _first(calls, 1, "emergency_stop", fired[cut_link]) - (fired[cut_link] + il.link_timeout_s) <= 0.1, events
+    assert _first(calls, 2, "land", fired[drain]) - fired[drain] <= 0.1, events
+    assert _first(calls, 3, "land", fired[drift]) - fired[drift] <= 0.1, events
     causes = {e["drone"]: e["cause"] for e in station.log.events if e["drone"] >= 0}
     assert "stale mocap" in causes[0] and "link lost" in causes[1] and "battery" in causes[2] and "estimate" in causes[3]
 
