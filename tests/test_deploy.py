@@ -319,10 +319,7 @@ def test_every_interlock_acts_within_100_ms_in_rehearsal(tmp_path):
         sim.estimate_offset[3] = (0.3, 0.0, 0.0)
 
     faults = [(1.0, freeze_mocap), (1.2, cut_link), (1.4, drain), (1.6, drift)]
-    # The loop-overrun interlock (its own test below) would land the whole swarm at a stall of
-    # this shared 2-core machine before the faults under test are injected: its limit is
-    # raised here, and only here.
-    station, sim, calls, fired = _rehearse(tmp_path, FOUR + "interlocks: {overrun_s: 1.0}\n", "apf", 4.0, faults)
+    station, sim, calls, fired = _rehearse(tmp_path, FOUR, "apf", 4.0, faults)
     events = [(round(e["t"], 3), e["drone"], e["action"], e["cause"]) for e in station.log.events]
     # The condition holds from the fault on (stale: once the last pose is older than the limit;
     # link: once it has been silent for the limit); the action must follow within 100 ms.

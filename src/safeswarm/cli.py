@@ -295,7 +295,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         last = scored[-1]
         print(f"{out}: update {last['update']}, success {last['success_rate']:.1%}, "
               f"collisions {last['collision_rate']:.1%}")
-    kept = json.loads((out / "policy.json").read_text())
+    from safeswarm.train.checkpoint import read_meta
+
+    kept = read_meta(out, "policy")
     which = f", update {kept['update']}: {kept['selected']}" if "selected" in kept else ""
     print(f"policy: {out / 'policy.json'}{which} (evaluate with --policy {out})")
     return 0

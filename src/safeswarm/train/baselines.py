@@ -144,7 +144,7 @@ def start_actor_from(folder: Path, algo, ts, env: LandingEnv, cfg: TrainConfig):
     if meta.get("algo") != cfg.algo:
         raise SafeSwarmError(f"init_actor {folder}: a single-agent run starts from a policy of its own learner "
                              f"(this run: {cfg.algo}, the policy: {meta.get('algo')})")
-    hidden = list(cfg.hidden) if cfg.algo == "ppo" else [64, 64]  # rejax's TD3 actor is 64 x 64
+    hidden = to_policy_tree(algo, ts, env.obs_size)[1]  # this run's actor (rejax's TD3: always 64 x 64)
     if list(meta["hidden"]) != hidden:
         raise SafeSwarmError(f"init_actor {folder}: its actor has hidden {meta['hidden']}; "
                              f"this run needs {hidden}")
