@@ -331,6 +331,25 @@ def test_every_interlock_acts_within_100_ms_in_rehearsal(tmp_path):
     assert "stale mocap" in causes[0] and "link lost" in causes[1] and "battery" in causes[2] and "estimate" in causes[3]
 
 
+def test_a_full_collection_in_flight_does_not_stall_the_loops(tmp_path):
+    import gc
+
+    # A grown process (the suite's, or a station that loaded jax, a policy and the simulator):
+    # a full cyclic collection walks every tracked object with the GIL held. Before the station
+    # froze its heap at take-off, one such walk here stalled the policy loop past the overrun
+    # interlock and landed the swarm.
+    ballast = [[] for _ in range(1_000_000)]
+
+    def collect(st, sim):
+        gc.collect()
+
+    station, sim, calls, fired = _rehearse(tmp_path, FOUR, "apf", 3.0, [(1.0, collect), (1.5, collect)])
+    causes = [e["cause"] for e in station.log.events if e["drone"] >= 0]
+    assert causes and all(c in ("touchdown", "flight time over") for c in causes), causes
+    assert gc.get_freeze_count() == 0  # the heap is handed back to the collector after the flight
+    assert len(ballast) == 1_000_000
+
+
 def test_operator_key_and_overrun_in_rehearsal(tmp_path):
     def key(st, sim):
         st.emergency.set()

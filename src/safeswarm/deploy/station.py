@@ -9,10 +9,16 @@ within `landing_height` of its pad's top (over the pad) gets the landing sequenc
 notify-setpoint-stop, then the high-level land, and once that has run its course, motors off.
 Landing drones stay under the interlocks until then (a lost link stops one). Every iteration is
 logged (`FlightLog`).
+
+From take-off to the end of the flight the objects that exist are frozen out of the cyclic
+garbage collector (`gc.freeze`): a full collection walks every tracked object with the GIL held,
+and with jax loaded that is 0.2 s or more, which stalls both loops past the overrun interlock
+(in the test suite's grown process it landed the whole swarm).
 """
 
 from __future__ import annotations
 
+import gc
 import threading
 import time
 from dataclasses import dataclass, field
@@ -36,6 +42,13 @@ def _track(history: list, t: float, p: np.ndarray, span: float) -> np.ndarray:
         history.pop(0)
     (t0, p0), (t1, p1) = history[0], history[-1]
     return (p1 - p0) / (t1 - t0) if t1 > t0 else np.zeros(3)
+
+
+def _hold_collector() -> None:
+    """Collect once, then freeze what is left: later collections walk only what the flight
+    itself allocates (mostly freed by reference counting), so they stay short."""
+    gc.collect()
+    gc.freeze()
 
 
 LAND_S = 2.0  # s the high-level land takes to come down to the pad's top
@@ -144,6 +157,7 @@ class GroundStation:
             time.sleep(max(0.0, next_t - time.monotonic()))
 
     def take_off(self):
+        _hold_collector()
         for link in self.links:
             link.arm()
         for link in self.links:
@@ -158,6 +172,7 @@ class GroundStation:
 
         sw, il = self.swarm, self.swarm.interlocks
         period = 1.0 / sw.policy_hz
+        _hold_collector()
         extpos = threading.Thread(target=self._extpos_loop, name="extpos", daemon=True)
         extpos.start()
         start = time.monotonic()
@@ -223,4 +238,5 @@ class GroundStation:
         finally:
             self._stop.set()
             extpos.join(timeout=1)
+            gc.unfreeze()
 
