@@ -123,16 +123,18 @@ def test_resume_continues_exactly_as_the_uninterrupted_run(tmp_path):
         train(sc, replace(TINY, lr=TINY.lr / 2), None, tmp_path / "b", progress=False)
 
 
-def test_mappo_learns_to_land_one_drone_within_minutes(tmp_path):
+@pytest.mark.parametrize("critic", ["agent", "world"])
+def test_mappo_learns_to_land_one_drone_within_minutes(tmp_path, critic):
     """From a fresh actor to landing: success of the deterministic policy on held-out
-    evaluation episodes, before training and after 160 updates (about 1.5 minutes here)."""
+    evaluation episodes, before training and after 160 updates (about 1.5 minutes here), with
+    either critic."""
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.evaluation.runner import run_episodes
     from safeswarm.policies import resolve
     from safeswarm.safety import SafetyConfig
 
     sc = load("single")
-    cfg = TrainConfig(worlds=1024, rollout=16, updates=160, checkpoint_every=160)
+    cfg = TrainConfig(worlds=1024, rollout=16, updates=160, checkpoint_every=160, critic=critic)
     untrained = train(sc, replace(cfg, updates=1), SafetyConfig(), tmp_path / "before", progress=False)
     history = train(sc, cfg, SafetyConfig(), tmp_path / "run", progress=False)
     env = LandingEnv(sc, 200, SafetyConfig())
@@ -154,6 +156,36 @@ def test_two_devices_train_and_resume_exactly(tmp_path):
     assert [[m[k] for k in keys] for m in straight] == [[m[k] for k in keys] for m in resumed]
     with pytest.raises(SafeSwarmError, match="devices: must divide worlds"):
         replace(two, worlds=15, minibatches=1).validate()
+
+
+def test_the_world_critic_values_each_drone_from_one_pass_and_resumes_exactly_on_two_devices(tmp_path):
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.train.mappo import MAPPO
+
+    sc = load("static")
+    world = replace(TINY, critic="world", devices=2, worlds=16)
+    algo = MAPPO(LandingEnv(sc, 8, None, final_obs=True), replace(world, devices=1))
+    rs = algo.init(jax.random.key(0))
+    # One pass over each world's state gives every drone its value; nothing reads a drone id.
+    assert algo.critic_size == algo.env.state_size
+    assert algo.value(rs.learner, rs.obs).shape == (8, sc.n_drones)
+    # The heads are the drones': a drone's value moves with its own head's weights only.
+    p = rs.learner.params
+    out_bias = lambda path, x: x.at[2].add(1.0) if jax.tree_util.keystr(path).endswith("['Dense_1']['bias']") else x  # noqa: E731
+    shifted = rs.learner.replace(params=p.replace(critic=jax.tree_util.tree_map_with_path(out_bias, p.critic)))
+    dv = algo.value(shifted, rs.obs) - algo.value(rs.learner, rs.obs)
+    assert np.all(np.abs(np.asarray(dv[:, 2])) > 0) and np.all(np.asarray(dv[:, [0, 1, 3]]) == 0)
+    straight = train(sc, world, None, tmp_path / "a", progress=False)
+    train(sc, world, None, tmp_path / "b", progress=False, stop_after=2)
+    resumed = train(sc, world, None, tmp_path / "b", progress=False)
+    keys = ("reward", "value_loss", "policy_loss", "success_rate")
+    assert [[m[k] for k in keys] for m in straight] == [[m[k] for k in keys] for m in resumed]
+    assert all(np.isfinite(m["value_loss"]) for m in straight)
+    # A run folder of the agent critic is another run, and ippo has no centralised critic.
+    with pytest.raises(SafeSwarmError, match="another configuration"):
+        train(sc, replace(world, critic="agent"), None, tmp_path / "b", progress=False)
+    with pytest.raises(SafeSwarmError, match="critic"):
+        replace(world, algo="ippo").validate()
 
 
 def test_the_shipped_single_policy_loads_and_lands():

@@ -244,15 +244,17 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
     rows = []
     print(f"training throughput, {sc.name} ({sc.n_drones} drones), MAPPO, safety {args.safety}, "
           f"{cfg.worlds} worlds x {cfg.rollout} steps per update")
-    for d in args.devices:
-        r = bench_throughput(sc, cfg, d, args.seconds, safety)
-        rows.append(r)
-        ratio = "" if not rows[:-1] else f"  ({r['agent_steps_per_s'] / rows[0]['agent_steps_per_s']:.2f}x)"
-        print(f"  {d} device(s): {r['update_s']:.2f} s per update = {r['agent_steps_per_s']:,.0f} agent-steps/s"
-              + ratio, flush=True)
+    for critic in args.critic:
+        for d in args.devices:
+            r = {"critic": critic, **bench_throughput(sc, replace(cfg, critic=critic), d, args.seconds, safety)}
+            rows.append(r)
+            ratio = "" if not rows[:-1] else f"  ({r['agent_steps_per_s'] / rows[0]['agent_steps_per_s']:.2f}x)"
+            print(f"  {critic} critic, {d} device(s): {r['update_s']:.2f} s per update = "
+                  f"{r['agent_steps_per_s']:,.0f} agent-steps/s" + ratio, flush=True)
     result = {"scenario": sc.name, "safety": args.safety, "throughput": rows}
     if args.target is not None:
-        tt = time_to_target(sc, replace(cfg, devices=max(args.devices), updates=args.max_updates), safety,
+        tt = time_to_target(sc, replace(cfg, critic=args.critic[0], devices=max(args.devices),
+                                        updates=args.max_updates), safety,
                             args.target, progress=not args.quiet)
         result["time_to_target"] = tt
         verdict = "reached" if tt["reached"] else "NOT reached"
@@ -275,7 +277,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     check_feasible(sc)
     cfg = TrainConfig(algo=args.algo, seed=args.seed)
     overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "epochs", "minibatches",
-                                               "action_frame", "checkpoint_every", "devices", "init_actor")
+                                               "action_frame", "checkpoint_every", "devices", "init_actor", "critic")
                  if getattr(args, k) is not None}
     if args.init_actor:
         from safeswarm.policies.pretrained import policy_folder
@@ -466,6 +468,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--action-frame", choices=["pad", "world"],
                     help="pad: the policy's velocity is relative to its pad's, so it keeps up with moving pads; "
                          "world: the velocity itself; the same on static pads (default: pad)")
+    tr.add_argument("--critic", choices=["agent", "world"],
+                    help="mappo/marlander: agent (the global state and the drone's id, a pass per drone) or "
+                         "world (a pass per world, a value per drone out: less work) (default: agent)")
     tr.add_argument("--epochs", type=_positive_int, help="PPO passes over each rollout (default: 4)")
     tr.add_argument("--minibatches", type=_positive_int, help="minibatches per pass (default: 4)")
     tr.add_argument("--checkpoint-every", type=_positive_int, help="updates between checkpoints (default: 10)")
@@ -531,6 +536,9 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--devices", type=_positive_int, nargs="+", default=[1, 2],
                     help="device counts to time (default: 1 2)")
     bt.add_argument("--seconds", type=float, default=20.0, help="timing window per device count")
+    bt.add_argument("--critic", choices=["agent", "world"], nargs="+", default=["agent", "world"],
+                    help="MAPPO critics to time, each on every device count; --target trains with the "
+                         "first (default: agent world)")
     bt.add_argument("--target", type=float, help="also train from scratch until this training success rate")
     bt.add_argument("--max-updates", type=_positive_int, default=1500, help="give up after (default: 1500)")
     bt.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, fields
 from safeswarm.errors import SafeSwarmError
 
 ALGOS = ("mappo", "ippo", "marlander", "ppo", "td3")
+CRITICS = ("agent", "world")
 ACTION_FRAMES = ("pad", "world")
 MARLANDER_MAX_SPEED = 3.0
 """m/s: MARLander's swarm flies at up to 3 m/s, with no safety layer between policy and drone."""
@@ -18,6 +19,11 @@ class TrainConfig:
     """mappo: centralised critic on the global state; ippo: each drone's critic on its own
     observation; marlander: MAPPO as MARLander flies it (no safety layer, up to 3 m/s:
     `train_variant`); ppo, td3: rejax's single-agent learners on a one-drone scenario (`train.baselines`)."""
+    critic: str = "agent"
+    """mappo and marlander: agent — the critic reads the global state with the drone's one-hot
+    id, one pass per drone (MAPPO's agent-specific state); world — one pass per world on the
+    global state with one value out per drone (a quarter of the critic's work with 4 drones).
+    Minibatches then hold whole world-steps, every drone of each."""
     worlds: int = 1024
     """Environments stepped at once."""
     rollout: int = 16
@@ -71,6 +77,10 @@ class TrainConfig:
                 raise SafeSwarmError(f"{f}: must be > 0 (got {getattr(self, f)})")
         if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1):
             raise SafeSwarmError("gamma must be in (0, 1] and gae_lambda in [0, 1]")
+        if self.critic not in CRITICS:
+            raise SafeSwarmError(f"critic: unknown {self.critic!r}; known: {', '.join(CRITICS)}")
+        if self.critic == "world" and self.algo not in ("mappo", "marlander"):
+            raise SafeSwarmError(f"critic: 'world' is a centralised critic; --algo {self.algo} has none")
         if self.action_frame not in ACTION_FRAMES:
             raise SafeSwarmError(f"action_frame: {self.action_frame!r}; known: {', '.join(ACTION_FRAMES)}")
         if not self.hidden or min(self.hidden) < 1:

@@ -65,8 +65,10 @@ class MAPPO:
         self.env, self.cfg = env, cfg.validate()
         self.n = env.n_agents
         self.actor = Actor(cfg.hidden, extra=N_GAINS if cfg.barriernet else 0, init_log_std=cfg.init_log_std)
-        self.critic = Critic(cfg.hidden)
-        self.critic_size = env.obs_size if cfg.algo == "ippo" else (env.state_size + self.n)
+        self.per_world = cfg.critic == "world"
+        self.critic = Critic(cfg.hidden, outputs=self.n if self.per_world else None)
+        self.critic_size = (env.obs_size if cfg.algo == "ippo" else
+                            env.state_size if self.per_world else env.state_size + self.n)
         # Actor and critic clip their gradients each on its own: under one global norm, the
         # critic's large early errors (landing bonus, crash penalty) shrank the actor's steps too.
         own = lambda: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr, eps=1e-5))
@@ -77,6 +79,8 @@ class MAPPO:
     def critic_input(self, obs: Observation) -> Array:
         if self.cfg.algo == "ippo":
             return obs.local
+        if self.per_world:
+            return obs.state
         b = obs.state.shape[0]
         ids = jnp.broadcast_to(jnp.eye(self.n), (b, self.n, self.n))
         return jnp.concatenate([jnp.broadcast_to(obs.state[:, None], (b, self.n, obs.state.shape[-1])), ids], -1)
@@ -211,12 +215,15 @@ class MAPPO:
 
         # Normalisers move with the data, once per rollout, before the update that uses them.
         obs_stats = lr.obs_stats.update(traj["local"], mask, self._total)
-        critic_stats = lr.critic_stats.update(traj["critic_in"], mask, self._total)
+        critic_stats = lr.critic_stats.update(traj["critic_in"], mask.any(-1) if self.per_world else mask, self._total)
         value_stats = lr.value_stats.update(ret[..., None], mask, self._total)
 
-        flat = lambda x: x.reshape((-1,) + x.shape[3:]) if x.ndim >= 3 else x.reshape(-1)
+        # A sample is one drone's step, or with the per-world critic one world's step with all
+        # its drones (the critic's input is the world's, not a drone's).
+        flat = (lambda x: x.reshape((-1,) + x.shape[2:])) if self.per_world else \
+            (lambda x: x.reshape((-1,) + x.shape[3:]) if x.ndim >= 3 else x.reshape(-1))
         batch = {k: flat(traj[k]) for k in ("local", "critic_in", "z", "logp", "value")}
-        batch.update(adv=adv.reshape(-1), ret=ret.reshape(-1), mask=mask.reshape(-1).astype(jnp.float32))
+        batch.update(adv=flat(adv), ret=flat(ret), mask=flat(mask).astype(jnp.float32))
         m = batch["mask"]
         count = jnp.maximum(self._total(m.sum()), 1)
         a_mean = self._total(jnp.sum(batch["adv"] * m)) / count

@@ -82,11 +82,15 @@ class Actor(nn.Module):
 
 
 class Critic(nn.Module):
+    """Values of x (..., size): (...) with `outputs` None, else (..., outputs) — one value per
+    drone from one pass over a world's state."""
     hidden: Sequence[int]
+    outputs: int | None = None
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        return MLP(self.hidden, 1, out_scale=1.0)(x)[..., 0]
+        v = MLP(self.hidden, self.outputs or 1, out_scale=1.0)(x)
+        return v[..., 0] if self.outputs is None else v
 
 
 def gaussian_log_prob(z: Array, mean: Array, log_std: Array) -> Array:
