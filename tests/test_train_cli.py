@@ -78,3 +78,19 @@ def test_marlander_trains_without_the_safety_layer_at_its_own_speed(tmp_path):
     config = json.loads((out / "config.json").read_text())
     assert config["safety"] is None and config["scenario"]["max_speed"] == 3.0
     assert json.loads((out / "policy.json").read_text())["max_speed"] == 3.0
+
+
+def test_bench_train_times_each_critic_and_the_rollout_alone(tmp_path):
+    out = tmp_path / "bench.json"
+    p = _cli("bench", "train", "--scenario", "single", "--worlds", "16", "--seconds", "0.5", "--devices", "1",
+             "--critic", "agent", "world", "--json", str(out))
+    stdout, err = p.communicate(timeout=600)
+    assert p.returncode == 0, err.decode()[-2000:]
+    rows = json.loads(out.read_text())["throughput"]
+    assert [r["critic"] for r in rows] == ["agent", "world"]
+    for r in rows:
+        assert r["agent_steps_per_s"] == r["worlds"] * r["rollout"] * 1 / r["update_s"]
+        assert 0 < r["rollout_s"] and 0 < r["update_s"]
+    printed = stdout.decode()
+    assert "agent critic, 1 device(s)" in printed and "world critic, 1 device(s)" in printed
+    assert printed.count("rollout alone") == 2

@@ -27,8 +27,15 @@ def bench_throughput(sc: Scenario, cfg: TrainConfig, devices: int, seconds: floa
     rs = algo.init(jax.random.key(cfg.seed))
     per_update = seconds_per_call(lambda r: (algo.iterate(r)[0],), (rs,), seconds, thread=True)
     steps = cfg.worlds * cfg.rollout * sc.n_drones
-    return {"devices": devices, "worlds": cfg.worlds, "rollout": cfg.rollout, "update_s": per_update,
-            "agent_steps_per_s": steps / per_update}
+    out = {"devices": devices, "worlds": cfg.worlds, "rollout": cfg.rollout, "update_s": per_update,
+           "agent_steps_per_s": steps / per_update}
+    if devices == 1:
+        # Where the time goes: the rollout alone (environment, filter, actor and critic
+        # forward passes); the rest of an update is GAE and the PPO epochs.
+        roll = jax.jit(lambda lr, s, o, k: (lr, *algo.rollout(lr, s, o, k)[0], jax.random.split(k)[0]))
+        out["rollout_s"] = seconds_per_call(roll, (rs.learner, rs.env_state, rs.obs, rs.key), seconds / 2,
+                                            thread=True)
+    return out
 
 
 def smoothed_success(history: list[dict], window: int) -> float:

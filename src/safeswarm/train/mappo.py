@@ -186,9 +186,11 @@ class MAPPO:
         # state, scalars for the metrics.
         return rs, {k: jax.ShapeDtypeStruct((), jnp.float32) for k in METRICS}
 
-    def _iterate(self, rs: RunnerState) -> tuple[RunnerState, dict]:
+    def rollout(self, lr: "Learner", env_state, obs: Observation, key: Array):
+        """`cfg.rollout` steps of every world under the current policy, through the filter:
+        ((env_state, obs) after them, the trajectory). Pure; `_iterate` runs it, and
+        `bench train` times it alone."""
         cfg, env = self.cfg, self.env
-        lr = rs.learner
 
         def step(carry, key):
             s, obs = carry
@@ -204,9 +206,14 @@ class MAPPO:
                        intervened=info.filtered.changed & obs.active, landed=info.agent_landed)
             return (s, nxt), out
 
+        return jax.lax.scan(step, (env_state, obs), jax.random.split(key, cfg.rollout))
+
+    def _iterate(self, rs: RunnerState) -> tuple[RunnerState, dict]:
+        cfg = self.cfg
+        lr = rs.learner
         key, k_roll, k_upd = jax.random.split(rs.key, 3)
         k_roll, k_upd = self._local_key(k_roll), self._local_key(k_upd)
-        (env_state, obs), traj = jax.lax.scan(step, (rs.env_state, rs.obs), jax.random.split(k_roll, cfg.rollout))
+        (env_state, obs), traj = self.rollout(lr, rs.env_state, rs.obs, k_roll)
         last_value = self.value(lr, obs)
         done = traj["done"][..., None]
         adv, ret = gae(traj["reward"], traj["value"], last_value, traj["terminal"], traj["truncated"][..., None] & ~traj["terminal"],
