@@ -181,7 +181,7 @@ def test_the_world_critic_values_each_drone_from_one_pass_and_resumes_exactly_on
     keys = ("reward", "value_loss", "policy_loss", "success_rate")
     assert [[m[k] for k in keys] for m in straight] == [[m[k] for k in keys] for m in resumed]
     assert all(np.isfinite(m["value_loss"]) for m in straight)
-    # A run folder of the agent critic is another run, and ippo has no centralised critic.
+    # A world-critic run folder refuses the agent critic (another run), and ippo has no centralised critic.
     with pytest.raises(SafeSwarmError, match="another configuration"):
         train(sc, replace(world, critic="agent"), None, tmp_path / "b", progress=False)
     with pytest.raises(SafeSwarmError, match="critic"):
