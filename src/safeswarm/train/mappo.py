@@ -227,8 +227,8 @@ class MAPPO:
 
         # A sample is one drone's step, or with the per-world critic one world's step with all
         # its drones (the critic's input is the world's, not a drone's).
-        flat = (lambda x: x.reshape((-1,) + x.shape[2:])) if self.per_world else \
-            (lambda x: x.reshape((-1,) + x.shape[3:]) if x.ndim >= 3 else x.reshape(-1))
+        lead = 2 if self.per_world else 3  # (rollout, world) or (rollout, world, drone)
+        flat = lambda x: x.reshape((-1,) + x.shape[lead:])  # noqa: E731
         batch = {k: flat(traj[k]) for k in ("local", "critic_in", "z", "logp", "value")}
         batch.update(adv=flat(adv), ret=flat(ret), mask=flat(mask).astype(jnp.float32))
         m = batch["mask"]

@@ -94,10 +94,10 @@ def prepare_folder(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, 
         except ValueError as e:
             raise SafeSwarmError(f"{config_path}: not readable ({e})") from None
         # The same run may be extended (more updates); anything else is another run. Runs from
-        # before the pad-relative action flew in the world frame;
-        # runs from before the per-world critic had MAPPO's agent critic.
+        # before the pad-relative action flew in the world frame; runs from before the
+        # per-world critic had MAPPO's agent critic.
         previous["train"].setdefault("action_frame", "world")
-        previous["train"].setdefault("critic", "agent")  # runs from before the per-world critic
+        previous["train"].setdefault("critic", "agent")
         strip = lambda d: {**d, "train": {k: v for k, v in d["train"].items() if k != "updates"}}
         if strip(previous) != strip(json.loads(json.dumps(described))):
             raise SafeSwarmError(f"{out}: holds a run with another configuration; use a new --out")
