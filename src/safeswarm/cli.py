@@ -249,7 +249,8 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
             r = {"critic": critic, **bench_throughput(sc, replace(cfg, critic=critic), d, args.seconds, safety)}
             rows.append(r)
             ratio = "" if not rows[:-1] else f"  ({r['agent_steps_per_s'] / rows[0]['agent_steps_per_s']:.2f}x)"
-            split = f"; rollout alone {r['rollout_s']:.2f} s" if "rollout_s" in r else ""
+            split = (f"; rollout alone {r['rollout_s']:.2f} s, learner alone {r['learn_s']:.2f} s"
+                     if "rollout_s" in r else "")
             print(f"  {critic} critic, {d} device(s): {r['update_s']:.2f} s per update = "
                   f"{r['agent_steps_per_s']:,.0f} agent-steps/s" + ratio + split, flush=True)
     result = {"scenario": sc.name, "safety": args.safety, "throughput": rows}

@@ -31,10 +31,14 @@ def bench_throughput(sc: Scenario, cfg: TrainConfig, devices: int, seconds: floa
            "agent_steps_per_s": steps / per_update}
     if devices == 1:
         # Where the time goes: the rollout alone (environment, filter, actor and critic
-        # forward passes); the rest of an update is GAE and the PPO epochs.
+        # forward passes) and the learner alone on one rollout's trajectory (GAE, the
+        # normalisers and the PPO epochs).
         roll = jax.jit(lambda lr, s, o, k: (lr, *algo.rollout(lr, s, o, k)[0], jax.random.split(k)[0]))
         out["rollout_s"] = seconds_per_call(roll, (rs.learner, rs.env_state, rs.obs, rs.key), seconds / 2,
                                             thread=True)
+        _, traj = jax.jit(algo.rollout)(rs.learner, rs.env_state, rs.obs, rs.key)
+        learn = jax.jit(lambda lr, t, o, k: (algo.learn(lr, t, o, k)[0], t, o, jax.random.split(k)[0]))
+        out["learn_s"] = seconds_per_call(learn, (rs.learner, traj, rs.obs, rs.key), seconds / 2, thread=True)
     return out
 
 

@@ -209,11 +209,17 @@ class MAPPO:
         return jax.lax.scan(step, (env_state, obs), jax.random.split(key, cfg.rollout))
 
     def _iterate(self, rs: RunnerState) -> tuple[RunnerState, dict]:
-        cfg = self.cfg
-        lr = rs.learner
         key, k_roll, k_upd = jax.random.split(rs.key, 3)
         k_roll, k_upd = self._local_key(k_roll), self._local_key(k_upd)
-        (env_state, obs), traj = self.rollout(lr, rs.env_state, rs.obs, k_roll)
+        (env_state, obs), traj = self.rollout(rs.learner, rs.env_state, rs.obs, k_roll)
+        learner, metrics = self.learn(rs.learner, traj, obs, k_upd)
+        return RunnerState(learner=learner, env_state=env_state, obs=obs, key=key, update=rs.update + 1), metrics
+
+    def learn(self, lr: "Learner", traj: dict, obs: Observation, k_upd: Array) -> tuple["Learner", dict]:
+        """The PPO update on one rollout's trajectory (`obs`: the observation after it, for
+        the bootstrap): GAE, the normalisers, `epochs` passes of minibatch steps, and the
+        rollout's metrics. Pure; `bench train` times it alone."""
+        cfg = self.cfg
         last_value = self.value(lr, obs)
         done = traj["done"][..., None]
         adv, ret = gae(traj["reward"], traj["value"], last_value, traj["terminal"], traj["truncated"][..., None] & ~traj["terminal"],
@@ -288,6 +294,5 @@ class MAPPO:
             "drone_landing_rate": t(jnp.sum(traj["landed"])) / jnp.maximum(t(jnp.sum(traj["terminal"])), 1),
         }
         metrics = {k: metrics[k].astype(jnp.float32) for k in METRICS}
-        learner = Learner(params=params, opt_state=opt_state, obs_stats=obs_stats, critic_stats=critic_stats,
-                          value_stats=value_stats)
-        return RunnerState(learner=learner, env_state=env_state, obs=obs, key=key, update=rs.update + 1), metrics
+        return Learner(params=params, opt_state=opt_state, obs_stats=obs_stats, critic_stats=critic_stats,
+                       value_stats=value_stats), metrics

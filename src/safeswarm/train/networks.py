@@ -64,9 +64,15 @@ class MLP(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
+        # The layers see one matrix of rows: XLA:CPU lowers the backward pass of a dot over
+        # (world, drone, features) to a slower loop than its rank-2 matrix kernel; an update
+        # with the world critic took 1.2x as long with the axes kept (bench/mlp_layout.py).
+        lead = x.shape[:-1]
+        x = x.reshape((-1, x.shape[-1]))
         for h in self.hidden:
             x = nn.tanh(nn.Dense(h, kernel_init=nn.initializers.orthogonal(np.sqrt(2)))(x))
-        return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale))(x)
+        x = nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale))(x)
+        return x.reshape(lead + (self.out,))
 
 
 class Actor(nn.Module):
