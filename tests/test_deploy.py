@@ -350,6 +350,26 @@ def test_a_full_collection_in_flight_does_not_stall_the_loops(tmp_path):
     assert len(ballast) == 1_000_000
 
 
+def test_a_take_off_that_fails_hands_the_heap_back_to_the_collector(tmp_path):
+    import gc
+
+    from safeswarm.deploy.run import prepare
+
+    station, closers, *_ = prepare(_file(tmp_path, ONE), "apf", True, tmp_path / "flight")
+
+    def refuse():
+        raise RuntimeError("arming refused")
+
+    station.links[0].arm = refuse
+    try:
+        with pytest.raises(RuntimeError, match="arming refused"):
+            station.take_off()
+    finally:
+        for close in reversed(closers):
+            close()
+    assert gc.get_freeze_count() == 0
+
+
 def test_operator_key_and_overrun_in_rehearsal(tmp_path):
     def key(st, sim):
         st.emergency.set()

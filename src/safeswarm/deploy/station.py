@@ -158,12 +158,16 @@ class GroundStation:
 
     def take_off(self):
         _hold_collector()
-        for link in self.links:
-            link.arm()
-        for link in self.links:
-            link.takeoff(self.swarm.takeoff_height, self.swarm.takeoff_s)
-        self.log.event(time.monotonic(), -1, "takeoff", f"to {self.swarm.takeoff_height} m")
-        time.sleep(self.swarm.takeoff_s + 0.5)
+        try:
+            for link in self.links:
+                link.arm()
+            for link in self.links:
+                link.takeoff(self.swarm.takeoff_height, self.swarm.takeoff_s)
+            self.log.event(time.monotonic(), -1, "takeoff", f"to {self.swarm.takeoff_height} m")
+            time.sleep(self.swarm.takeoff_s + 0.5)
+        except BaseException:
+            gc.unfreeze()  # no flight follows: the heap goes back to the collector
+            raise
 
     # -- the policy loop ----------------------------------------------------------------------
     def fly(self, duration_s: float) -> None:
