@@ -66,7 +66,7 @@ class MLP(nn.Module):
     def __call__(self, x: Array) -> Array:
         # The layers see one matrix of rows: XLA:CPU lowers the backward pass of a dot over
         # (world, drone, features) to a slower loop than its rank-2 matrix kernel; an update
-        # with the world critic took 1.2x as long with the axes kept (bench/mlp_layout.py).
+        # with the world critic took 1.13-1.39x as long with the axes kept (bench/mlp_layout.py).
         lead = x.shape[:-1]
         x = x.reshape((-1, x.shape[-1]))
         for h in self.hidden:
