@@ -240,10 +240,17 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
 
     sc = load(args.scenario)
     cfg = replace(TrainConfig(), worlds=args.worlds).validate()
+    if args.init_actor:
+        from safeswarm.policies.pretrained import policy_folder
+        from safeswarm.train.run import check_init_actor
+
+        cfg = replace(cfg, init_actor=str(policy_folder(args.init_actor)))
+        check_init_actor(cfg)
     safety = _safety(args.safety)
     rows = []
+    start = f", actor from {args.init_actor}" if args.init_actor else ", fresh policy"
     print(f"training throughput, {sc.name} ({sc.n_drones} drones), MAPPO, safety {args.safety}, "
-          f"{cfg.worlds} worlds x {cfg.rollout} steps per update")
+          f"{cfg.worlds} worlds x {cfg.rollout} steps per update{start}")
     for critic in args.critic:
         for d in args.devices:
             r = {"critic": critic, **bench_throughput(sc, replace(cfg, critic=critic), d, args.seconds, safety)}
@@ -253,7 +260,7 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
                      if "rollout_s" in r else "")
             print(f"  {critic} critic, {d} device(s): {r['update_s']:.2f} s per update = "
                   f"{r['agent_steps_per_s']:,.0f} agent-steps/s" + ratio + split, flush=True)
-    result = {"scenario": sc.name, "safety": args.safety, "throughput": rows}
+    result = {"scenario": sc.name, "safety": args.safety, "init_actor": args.init_actor, "throughput": rows}
     if args.target is not None:
         tt = time_to_target(sc, replace(cfg, critic=args.critic[0], devices=max(args.devices),
                                         updates=args.max_updates), safety,
@@ -541,7 +548,11 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--critic", choices=["agent", "world"], nargs="+", default=["agent", "world"],
                     help="MAPPO critics to time, each on every device count; --target trains with the "
                          "first (default: agent world)")
-    bt.add_argument("--target", type=float, help="also train from scratch until this training success rate")
+    bt.add_argument("--init-actor", metavar="POLICY",
+                    help="start the actor from this policy (pretrained:NAME or a run folder): a trained "
+                         "policy's flights make the filter and the resets work as in a real run, which a "
+                         "fresh policy's hovering does not")
+    bt.add_argument("--target", type=float, help="also train until this training success rate")
     bt.add_argument("--max-updates", type=_positive_int, default=1500, help="give up after (default: 1500)")
     bt.add_argument("--quiet", action="store_true", help="no progress bar")
     bt.add_argument("--json", help="also write the figures to this JSON file")

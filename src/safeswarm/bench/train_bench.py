@@ -16,7 +16,7 @@ from safeswarm.safety.barriers import SafetyConfig
 from safeswarm.scenario.spec import Scenario
 from safeswarm.train.config import TrainConfig
 from safeswarm.train.mappo import MAPPO
-from safeswarm.train.run import train
+from safeswarm.train.run import start_actor_from, train
 
 
 def bench_throughput(sc: Scenario, cfg: TrainConfig, devices: int, seconds: float,
@@ -25,6 +25,8 @@ def bench_throughput(sc: Scenario, cfg: TrainConfig, devices: int, seconds: floa
     env = LandingEnv(sc, cfg.worlds // devices, safety, final_obs=True)
     algo = MAPPO(env, cfg, devices=devices)
     rs = algo.init(jax.random.key(cfg.seed))
+    if cfg.init_actor:
+        rs = rs.replace(learner=start_actor_from(Path(cfg.init_actor), rs.learner, env, cfg))
     per_update = seconds_per_call(lambda r: (algo.iterate(r)[0],), (rs,), seconds, thread=True)
     steps = cfg.worlds * cfg.rollout * sc.n_drones
     out = {"devices": devices, "worlds": cfg.worlds, "rollout": cfg.rollout, "update_s": per_update,
