@@ -35,10 +35,17 @@ def bench_throughput(sc: Scenario, cfg: TrainConfig, devices: int, seconds: floa
         # Where the time goes: the rollout alone (environment, filter, actor and critic
         # forward passes) and the learner alone on one rollout's trajectory (GAE, the
         # normalisers and the PPO epochs).
-        roll = jax.jit(lambda lr, s, o, k: (lr, *algo.rollout(lr, s, o, k)[0], jax.random.split(k)[0]))
+        # One program, timed and then run once more for the learner's trajectory: it keeps
+        # the trajectory as an output, as the update consumes it.
+        rollout = jax.jit(lambda lr, s, o, k: (algo.rollout(lr, s, o, k), jax.random.split(k)[0]))
+
+        def roll(lr, s, o, k):
+            ((s, o), _), k = rollout(lr, s, o, k)
+            return lr, s, o, k
+
         out["rollout_s"] = seconds_per_call(roll, (rs.learner, rs.env_state, rs.obs, rs.key), seconds / 2,
                                             thread=True)
-        _, traj = jax.jit(algo.rollout)(rs.learner, rs.env_state, rs.obs, rs.key)
+        (_, traj), _ = rollout(rs.learner, rs.env_state, rs.obs, rs.key)
         learn = jax.jit(lambda lr, t, o, k: (algo.learn(lr, t, o, k)[0], t, o, jax.random.split(k)[0]))
         out["learn_s"] = seconds_per_call(learn, (rs.learner, traj, rs.obs, rs.key), seconds / 2, thread=True)
     return out
