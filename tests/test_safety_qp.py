@@ -96,11 +96,32 @@ def test_numpy_and_jax_twins_agree():
 def test_sparse_solve_gives_the_same_answers():
     probs = list(random_problems(np.random.default_rng(5), 1000, M))
     probs[2] = probs[2] - 1.0  # most nominal commands now meet every row
+    u, a, b, valid, lo, hi = probs
+    # Many of them outside the box with the box's clip meeting every row: sparse skips those.
+    clipped = np.clip(u, lo, hi)
+    box_only = (np.abs(u) > hi).any(-1) & ((np.einsum("nmk,nk->nm", a, clipped) >= b) | ~valid).all(-1)
+    assert box_only.sum() >= 100, box_only.sum()
     full = solve(np, *probs)
     for sparse in (solve_sparse(np, *probs),
                    jax.jit(lambda *x: solve_sparse(jnp, *x))(*[jnp.asarray(p) for p in probs])):
         assert np.abs(full.u - np.asarray(sparse.u)).max() <= 1e-5
         assert (full.infeasible == np.asarray(sparse.infeasible)).all()
+    # Unshifted: most problems bind two or three rows or none is feasible (the second pass's work).
+    raw = random_problems(np.random.default_rng(5), 1000, M)
+    full_raw = solve(np, *raw)
+    for sparse in (solve_sparse(np, *raw), jax.jit(lambda *x: solve_sparse(jnp, *x))(*[jnp.asarray(p) for p in raw])):
+        ok = ~full_raw.infeasible
+        assert (full_raw.infeasible == np.asarray(sparse.infeasible)).all()
+        assert np.abs(full_raw.u[ok] - np.asarray(sparse.u)[ok]).max() <= 1e-5
+    # Skipped problems (drones that no longer fly) keep the clipped command, flagged feasible.
+    skip = np.arange(len(u)) % 3 == 0
+    assert (np.abs(full.u - clipped).max(-1) > 1e-3)[skip].sum() >= 20  # the solve would have moved these
+    for sparse in (solve_sparse(np, *probs, skip=skip),
+                   jax.jit(lambda s, *x: solve_sparse(jnp, *x, skip=s))(skip, *[jnp.asarray(p) for p in probs])):
+        su = np.asarray(sparse.u)
+        assert np.abs(full.u[~skip] - su[~skip]).max() <= 1e-5
+        assert (full.infeasible[~skip] == np.asarray(sparse.infeasible)[~skip]).all()
+        assert np.abs(su[skip] - clipped[skip]).max() <= 1e-6 and not np.asarray(sparse.infeasible)[skip].any()
 
 
 def test_gradient_matches_finite_differences():

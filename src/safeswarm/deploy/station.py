@@ -223,7 +223,7 @@ class GroundStation:
                                         Sensed(*(np.asarray(x) for x in drones)),
                                         u_ref=np.stack([st.command for st in self.state]).astype(np.float32),
                                         pad=pads.astype(np.float32), pad_vel=pad_vel.astype(np.float32),
-                                        turn=escape_turn(np, self.safety, np.full(self.n, int((now - start) / period)),
+                                        flying=flying, turn=escape_turn(np, self.safety, np.full(self.n, int((now - start) / period)),
                                                          sw.policy_hz))
                     u, changed = np.asarray(f.u, float), np.asarray(f.changed)
                     for i in np.flatnonzero(flying):

@@ -115,6 +115,7 @@ class LandingEnv:
         solids, drones = self._sense(s, self.world.geometry(s))
         return filter_velocity(jnp, self.safety, self.limits, self.world.drone_pos(s), action, solids, drones,
                                u_ref=self.world.ref_vel(s), alpha=alpha, pad=s.pad_pos, pad_vel=s.pad_vel,
+                               flying=s.status == FLYING,
                                turn=escape_turn(jnp, self.safety, jnp.broadcast_to(s.step[:, None], s.status.shape),
                                                sc.policy_hz))
 

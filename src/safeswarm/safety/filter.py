@@ -63,7 +63,8 @@ class Filtered(NamedTuple):
 
 
 def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: Sensed, drones: Sensed,
-                    u_ref=None, alpha=None, differentiable: bool = False, pad=None, turn=None, pad_vel=None) -> Filtered:
+                    u_ref=None, alpha=None, differentiable: bool = False, pad=None, turn=None, pad_vel=None,
+                    flying=None) -> Filtered:
     """The command closest to `u_nominal` (..., 3) that keeps every barrier.
 
     u_ref (..., 3): the drone's reference velocity now (the command it is slewing toward
@@ -74,7 +75,8 @@ def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: 
     alpha (..., 3) overrides the configured class-K gains (BarrierNet). turn (...,): the deadlock
     escape's sense, `escape_turn` of the episode's step (default counter-clockwise). pad_vel
     (..., 3): the own pad's velocity, for the sideways limit at touchdown (`drift_box`; without
-    it, no such limit).
+    it, no such limit). flying (...,): drones whose command is flown; the others' (landed or
+    crashed drones, whose command the world ignores) are only clipped to the box, not solved.
     `differentiable` solves every problem of the batch (JAX can then differentiate through it)
     instead of only those whose nominal command breaks a barrier (same answers, faster).
     """
@@ -107,8 +109,11 @@ def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: 
     # those it can always keep by stopping, a pedestrian may be faster than it.
     yielding = xp.concatenate([solids.tag == PEDESTRIAN, xp.zeros_like(dm)], axis=-1)
     brake = None if u_ref is None else xp.clip(xp.zeros_like(u_ref), lo, hi)
-    sol = (solve if differentiable else solve_sparse)(xp, u_nom, a, b, valid, lo, hi, brake=brake,
-                                                      yielding=yielding, slack_weight=cfg.slack_weight)
+    if differentiable:
+        sol = solve(xp, u_nom, a, b, valid, lo, hi, brake=brake, yielding=yielding, slack_weight=cfg.slack_weight)
+    else:
+        sol = solve_sparse(xp, u_nom, a, b, valid, lo, hi, brake=brake, yielding=yielding,
+                           skip=None if flying is None else ~flying, slack_weight=cfg.slack_weight)
     correction = xp.sqrt(xp.sum((sol.u - u_asked) ** 2, axis=-1))  # against what the policy asked
     return Filtered(u=sol.u, changed=correction > cfg.change_threshold, correction=correction,
                     infeasible=sol.infeasible, slack=sol.slack, slack_event=sol.slack > cfg.slack_event)

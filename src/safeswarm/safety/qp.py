@@ -164,12 +164,20 @@ def _inverse3(h):
     return {k: v / det for k, v in {(0, 0): i00, (0, 1): i01, (0, 2): i02, (1, 1): i11, (1, 2): i12, (2, 2): i22}.items()}
 
 
-def _exact(xp, u0, ax, ay, az, b_t, live_t, lo_t, hi_t, tol: float, dual_tol: float):
-    """The enumeration solve in the batch-last layout: (u as 3 components (n,), infeasible (n,))."""
+def _exact(xp, u0, ax, ay, az, b_t, live_t, lo_t, hi_t, tol: float, dual_tol: float, most: int = 3):
+    """The enumeration solve in the batch-last layout: (u as 3 components (n,), infeasible (n,),
+    settled (n,): a KKT point was found, so u is the optimum).
+
+    `most` < 3 enumerates only the active sets with at most that many barrier rows: a KKT point
+    among them is still the optimum (the problem is convex), and where none is found the
+    problem is not settled (it may be feasible all the same).
+    """
     m, n = b_t.shape
     box_b = xp.concatenate([lo_t, -hi_t])  # (6, n)
     parts, oks = [], []
     for bar_idx, box_idx in active_sets(m):
+        if bar_idx.shape[1] > most:
+            continue
         g1, g2 = len(bar_idx), len(box_idx)
         rows = [((ax[bar_idx[:, j]][:, None], ay[bar_idx[:, j]][:, None], az[bar_idx[:, j]][:, None]),
                  b_t[bar_idx[:, j]][:, None]) for j in range(bar_idx.shape[1])]
@@ -211,13 +219,13 @@ def _exact(xp, u0, ax, ay, az, b_t, live_t, lo_t, hi_t, tol: float, dual_tol: fl
     order = xp.asarray(np.arange(count, dtype=np.int32))[:, None]
     best = xp.min(xp.where(cost == xp.min(cost, axis=0), order, count), axis=0)
     chosen = order == xp.minimum(best, count - 1)
-    return [xp.sum(xp.where(chosen, cand[k], 0.0), axis=0) for k in range(3)], infeasible
+    return [xp.sum(xp.where(chosen, cand[k], 0.0), axis=0) for k in range(3)], infeasible, xp.any(kkt, axis=0)
 
 
 def _core(xp, u0, a_t, b_t, live_t, lo_t, hi_t, target, yield_t, tol, dual_tol, slack_weight, newton_iters):
     """The whole filter in the batch-last layout: u (3, n), infeasible (n,), slack (n,)."""
     ax, ay, az = a_t[0], a_t[1], a_t[2]  # (m, n) each
-    hard, infeasible = _exact(xp, u0, ax, ay, az, b_t, live_t, lo_t, hi_t, tol, dual_tol)
+    hard, infeasible, _ = _exact(xp, u0, ax, ay, az, b_t, live_t, lo_t, hi_t, tol, dual_tol)
 
     def fallback():
         soft = _soft(xp, (ax, ay, az), b_t, live_t, lo_t, hi_t, target, slack_weight, newton_iters)
@@ -225,7 +233,7 @@ def _core(xp, u0, a_t, b_t, live_t, lo_t, hi_t, target, yield_t, tol, dual_tol, 
             return soft
         keep = live_t & ~yield_t
         drop = lambda x: xp.where(keep, x, 0.0)  # a yielded row becomes 0·u ≥ −1, like a dead one
-        firm, still = _exact(xp, xp.stack(soft), drop(ax), drop(ay), drop(az), xp.where(keep, b_t, -1.0), keep,
+        firm, still, _ = _exact(xp, xp.stack(soft), drop(ax), drop(ay), drop(az), xp.where(keep, b_t, -1.0), keep,
                              lo_t, hi_t, tol, dual_tol)
         return [xp.where(still, s_, f_) for s_, f_ in zip(soft, firm)]
 
@@ -273,28 +281,62 @@ def solve(xp, u_nom, a, b, valid, lo, hi, brake=None, yielding=None, tol: float 
     return _result(xp, *_core(xp, *args, tol, dual_tol, slack_weight, newton_iters), u_nom)
 
 
-def solve_sparse(xp, u_nom, a, b, valid, lo, hi, brake=None, yielding=None, capacity: float = 0.09,
+def solve_sparse(xp, u_nom, a, b, valid, lo, hi, brake=None, yielding=None, skip=None, capacity: float = 0.09,
                  tol: float = 1e-6, dual_tol: float = 1e-5, slack_weight: float = 1e4,
                  newton_iters: int = 16) -> QPSolution:
-    """`solve`, same answers, for batches where most nominal commands already satisfy every row
-    (then the nominal command is the optimum): only the others are solved, gathered in chunks of
-    `capacity` × batch. Forward only (JAX cannot differentiate its loop); the environment's path.
+    """`solve`, same answers, for batches where most nominal commands, once clipped to the box,
+    satisfy every barrier row: that clipped command is then the optimum (it is the optimum over the
+    box alone, and it lies in the smaller feasible set), so only the others are solved, gathered in
+    chunks of `capacity` × batch. Those are solved in two passes: first over the active sets with
+    at most one barrier row (under half the candidates; most problems end there), then in full
+    for the few left. Forward only (JAX cannot differentiate its loops); the environment's path.
+
+    skip (...,): problems whose answer nobody uses (drones that no longer fly): not solved, their
+    answer is the clipped command, and they are not flagged infeasible.
     """
-    u0, a_t, b_t, live_t, lo_t, hi_t, target, yield_t = _layout(xp, u_nom, a, b, valid, lo, hi, brake, yielding)
+    args = _layout(xp, u_nom, a, b, valid, lo, hi, brake, yielding)
+    u0, a_t, b_t, live_t, lo_t, hi_t, target, yield_t = args
     n = u0.shape[-1]
-    margin = xp.where(live_t, _dot(a_t, u0) - b_t, 0.0)
-    in_box = xp.all((u0 >= lo_t) & (u0 <= hi_t), axis=0)
-    need = ~(in_box & xp.all(margin >= 0.0, axis=0))
-    zero = xp.zeros((n,), dtype=u0.dtype)
+    # A drone near the floor, a wall or its speed limit leaves the box often while no barrier
+    # binds (a landing drone on most steps): those need no solve.
+    u_box = xp.clip(u0, lo_t, hi_t)
+    need = ~xp.all(xp.where(live_t, _dot(a_t, u_box) - b_t, 0.0) >= 0.0, axis=0)
+    if skip is not None:
+        need = need & ~xp.reshape(skip, (n,))
     rest = (tol, dual_tol, slack_weight, newton_iters)
+
+    def first(sub):  # -> (u, infeasible, slack), and which of them are settled
+        u, _, settled = _exact(xp, sub(u0), *sub(a_t), sub(b_t), sub(live_t), sub(lo_t), sub(hi_t), tol, dual_tol,
+                               most=1)
+        zero = xp.zeros_like(u[0])
+        return (xp.stack(u), zero > 0, zero), settled
+
+    def second(sub):
+        return _core(xp, *[None if x is None else sub(x) for x in args], *rest), None
+
+    carry = (u_box, xp.zeros((n,), bool), xp.zeros((n,), dtype=u0.dtype))
+    carry, left = _gathered(xp, need, capacity, first, carry)
+    carry, _ = _gathered(xp, left, capacity, second, carry)
+    return _result(xp, *carry, u_nom)
+
+
+def _gathered(xp, need, capacity: float, solve_cols, carry):
+    """Solve the problems marked in `need` (n,), gathered into chunks, and write their answers
+    into `carry` = (u (3, n), infeasible (n,), slack (n,)). solve_cols(sub) solves the problems
+    that `sub` gathers from a batch-last array and returns (answers, settled or None); only
+    settled answers are written. Returns the carry and the problems still unsettled."""
+    n = need.shape[-1]
     if xp is np:
         cols = np.flatnonzero(need)
-        u, infeasible, slack = u0.copy(), np.zeros(n, bool), zero
+        left = np.zeros(n, bool)
         if cols.size:
-            sub = lambda x: None if x is None else x[..., cols]
-            u[:, cols], infeasible[cols], slack[cols] = _core(
-                np, *[sub(x) for x in (u0, a_t, b_t, live_t, lo_t, hi_t, target, yield_t)], *rest)
-        return _result(np, u, infeasible, slack, u_nom)
+            answers, settled = solve_cols(lambda x: x[..., cols])
+            done = cols if settled is None else cols[settled]
+            keep = slice(None) if settled is None else settled
+            for dst, val in zip(carry, answers):
+                dst[..., done] = val[..., keep]
+            left[cols] = False if settled is None else ~settled
+        return carry, left
     import jax
 
     k = max(1, min(n, int(np.ceil(capacity * n))))
@@ -302,15 +344,18 @@ def solve_sparse(xp, u_nom, a, b, valid, lo, hi, brake=None, yielding=None, capa
     count = xp.sum(need)
     padded = xp.concatenate([order, xp.full((k,), n, order.dtype)])  # index n: nothing to write
 
-    def chunk(i, carry):
-        u, infeasible, slack = carry
+    def chunk(i, state):
+        carry, left = state
         cols = jax.lax.dynamic_slice_in_dim(padded, i * k, k)
+        # The last chunk's tail holds problems that need no solve: written back, a skipped one
+        # would take the solved answer instead of its own.
+        cols = xp.where(i * k + xp.arange(k) < count, cols, n)
         src = xp.minimum(cols, n - 1)
-        sub = lambda x: None if x is None else x[..., src]
-        u_c, inf_c, slack_c = _core(xp, *[sub(x) for x in (u0, a_t, b_t, live_t, lo_t, hi_t, target, yield_t)], *rest)
-        put = lambda dst, val: dst.at[..., cols].set(val, mode="drop")
-        return put(u, u_c), put(infeasible, inf_c), put(slack, slack_c)
+        answers, settled = solve_cols(lambda x: x[..., src])
+        if settled is not None:
+            left = left.at[cols].set(~settled, mode="drop")
+            cols = xp.where(settled, cols, n)
+        carry = tuple(dst.at[..., cols].set(val, mode="drop") for dst, val in zip(carry, answers))
+        return carry, left
 
-    carry = (u0, xp.zeros((n,), bool), zero)
-    u, infeasible, slack = jax.lax.fori_loop(0, (count + k - 1) // k, chunk, carry)
-    return _result(xp, u, infeasible, slack, u_nom)
+    return jax.lax.fori_loop(0, (count + k - 1) // k, chunk, (carry, xp.zeros((n,), bool)))
