@@ -83,7 +83,7 @@ def test_marlander_trains_without_the_safety_layer_at_its_own_speed(tmp_path):
 def test_bench_train_times_each_critic_and_the_rollout_and_learner_alone(tmp_path):
     out = tmp_path / "bench.json"
     p = _cli("bench", "train", "--scenario", "single", "--worlds", "16", "--seconds", "0.5", "--devices", "1",
-             "--critic", "agent", "world", "--init-actor", "pretrained:single", "--json", str(out))
+             "--critic", "agent", "world", "--init-actor", "pretrained:single", "--rounds", "2", "--json", str(out))
     stdout, err = p.communicate(timeout=600)
     assert p.returncode == 0, err.decode()[-2000:]
     result = json.loads(out.read_text())
@@ -92,6 +92,9 @@ def test_bench_train_times_each_critic_and_the_rollout_and_learner_alone(tmp_pat
     assert [r["critic"] for r in rows] == ["agent", "world"]
     for r in rows:
         assert r["agent_steps_per_s"] == r["worlds"] * r["rollout"] * 1 / r["update_s"]
+        # Two rounds, each configuration timed in each: the headline is their median, the best beside it.
+        assert len(r["update_s_rounds"]) == 2 and r["update_s"] == sum(r["update_s_rounds"]) / 2
+        assert r["best_agent_steps_per_s"] == r["worlds"] * r["rollout"] / min(r["update_s_rounds"])
         assert 0 < r["rollout_s"] and 0 < r["learn_s"] and 0 < r["update_s"]
     printed = stdout.decode()
     assert "actor from pretrained:single" in printed

@@ -247,19 +247,19 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
         cfg = replace(cfg, init_actor=str(policy_folder(args.init_actor)))
         check_init_actor(cfg)
     safety = _safety(args.safety)
-    rows = []
     start = f", actor from {args.init_actor}" if args.init_actor else ", fresh policy"
     print(f"training throughput, {sc.name} ({sc.n_drones} drones), MAPPO, safety {args.safety}, "
-          f"{cfg.worlds} worlds x {cfg.rollout} steps per update{start}")
-    for critic in args.critic:
-        for d in args.devices:
-            r = {"critic": critic, **bench_throughput(sc, replace(cfg, critic=critic), d, args.seconds, safety)}
-            rows.append(r)
-            ratio = "" if not rows[:-1] else f"  ({r['agent_steps_per_s'] / rows[0]['agent_steps_per_s']:.2f}x)"
-            split = (f"; rollout alone {r['rollout_s']:.2f} s, learner alone {r['learn_s']:.2f} s"
-                     if "rollout_s" in r else "")
-            print(f"  {critic} critic, {d} device(s): {r['update_s']:.2f} s per update = "
-                  f"{r['agent_steps_per_s']:,.0f} agent-steps/s" + ratio + split, flush=True)
+          f"{cfg.worlds} worlds x {cfg.rollout} steps per update{start}; every configuration timed in "
+          f"turns, {args.rounds} round(s) of {args.seconds / args.rounds:.0f} s, median round (best round)", flush=True)
+    configs = [(critic, d) for critic in args.critic for d in args.devices]
+    rows = bench_throughput(sc, cfg, configs, args.seconds, safety, rounds=args.rounds)
+    for r in rows:
+        ratio = "" if r is rows[0] else f"  ({r['agent_steps_per_s'] / rows[0]['agent_steps_per_s']:.2f}x)"
+        split = (f"; rollout alone {r['rollout_s']:.2f} s, learner alone {r['learn_s']:.2f} s"
+                 if "rollout_s" in r else "")
+        print(f"  {r['critic']} critic, {r['devices']} device(s): {r['update_s']:.2f} s per update = "
+              f"{r['agent_steps_per_s']:,.0f} agent-steps/s ({r['best_agent_steps_per_s']:,.0f})" + ratio + split,
+              flush=True)
     result = {"scenario": sc.name, "safety": args.safety, "init_actor": args.init_actor, "throughput": rows}
     if args.target is not None:
         tt = time_to_target(sc, replace(cfg, critic=args.critic[0], devices=max(args.devices),
@@ -544,7 +544,11 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--worlds", type=_positive_int, default=1024, help="(default: 1024)")
     bt.add_argument("--devices", type=_positive_int, nargs="+", default=[1, 2],
                     help="device counts to time (default: 1 2)")
-    bt.add_argument("--seconds", type=float, default=20.0, help="timing window per device count")
+    bt.add_argument("--seconds", type=float, default=20.0,
+                    help="timing window per configuration (critic x device count), split over the rounds")
+    bt.add_argument("--rounds", type=_positive_int, default=3,
+                    help="rounds of timing windows, every configuration in turn in each: the machine's "
+                         "slow spells then fall on all alike (default: 3)")
     bt.add_argument("--critic", choices=["agent", "world"], nargs="+", default=["agent", "world"],
                     help="MAPPO critics to time, each on every device count; --target trains with the "
                          "first (default: agent world)")

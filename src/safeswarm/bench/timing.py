@@ -7,27 +7,55 @@ import time
 import jax
 
 
-def seconds_per_call(fn, args: tuple, seconds: float, thread: bool = False, sync_every: int = 1) -> float:
-    """Wall seconds per call of fn(*args) over a window of `seconds`, after warm-up.
+class StepTimer:
+    """Times fn(*args) over windows. With `thread`, each call's output is the next call's args
+    (a step function's state), and each window goes on from the state the last one left:
+    windows of several timers can then be taken in turns, so that a noisy machine's slow
+    minutes fall on all of them alike.
 
-    With `thread`, each call's output is the next call's args (a step function's state).
-    Warm-up runs three calls: the first compiles, the second compiles again if the first
-    output's types differ from the input's. `sync_every` > 1 lets calls queue up between
-    waits, as a training loop does.
+    The first window is preceded by three warm-up calls: the first compiles, the second
+    compiles again if the first output's types differ from the input's. `sync_every` > 1 lets
+    calls queue up between waits, as a training loop does.
     """
-    out = None
-    for _ in range(3):
-        out = fn(*args)
-        args = out if thread else args
-    jax.block_until_ready(out)
-    calls, start = 0, time.perf_counter()
-    while True:
-        out = fn(*args)
-        args = out if thread else args
-        calls += 1
-        if calls % sync_every == 0:
+
+    def __init__(self, fn, args: tuple, thread: bool = False, sync_every: int = 1):
+        self.fn, self.args, self.thread, self.sync_every = fn, tuple(args), thread, sync_every
+        self.warm = False
+
+    def _call(self):
+        out = self.fn(*self.args)
+        if self.thread:
+            self.args = out
+        return out
+
+    def __call__(self, seconds: float) -> float:
+        """Wall seconds per call over a window of at least `seconds` (one call at least)."""
+        if not self.warm:
+            for _ in range(3):
+                out = self._call()
             jax.block_until_ready(out)
-            if time.perf_counter() - start >= seconds:
-                break
-    jax.block_until_ready(out)
-    return (time.perf_counter() - start) / calls
+            self.warm = True
+        calls, start = 0, time.perf_counter()
+        while True:
+            out = self._call()
+            calls += 1
+            if calls % self.sync_every == 0:
+                jax.block_until_ready(out)
+                if time.perf_counter() - start >= seconds:
+                    break
+        return (time.perf_counter() - start) / calls
+
+
+def seconds_per_call(fn, args: tuple, seconds: float, thread: bool = False, sync_every: int = 1) -> float:
+    """Wall seconds per call of fn(*args) over one window of `seconds`, after warm-up."""
+    return StepTimer(fn, args, thread, sync_every)(seconds)
+
+
+def in_turns(timers: dict, windows: dict, rounds: int) -> dict:
+    """Seconds per call of every timer, `rounds` times, each round taking every timer's window
+    (`windows[name]` seconds) in turn: {name: [seconds per call, one per round]}."""
+    times = {name: [] for name in timers}
+    for _ in range(rounds):
+        for name, timer in timers.items():
+            times[name].append(timer(windows[name]))
+    return times

@@ -5,12 +5,13 @@ when asked, the wall time a fresh run takes to reach a target training success r
 from __future__ import annotations
 
 import tempfile
+from statistics import median
 from dataclasses import replace
 from pathlib import Path
 
 import jax
 
-from safeswarm.bench.timing import seconds_per_call
+from safeswarm.bench.timing import StepTimer, in_turns
 from safeswarm.env.landing_env import LandingEnv
 from safeswarm.safety.barriers import SafetyConfig
 from safeswarm.scenario.spec import Scenario
@@ -19,22 +20,19 @@ from safeswarm.train.mappo import MAPPO
 from safeswarm.train.run import start_actor_from, train
 
 
-def bench_throughput(sc: Scenario, cfg: TrainConfig, devices: int, seconds: float,
-                     safety: SafetyConfig | None) -> dict:
+def throughput_timers(sc: Scenario, cfg: TrainConfig, devices: int, safety: SafetyConfig | None) -> dict:
+    """Timers (`StepTimer`, threaded) of one configuration: whole MAPPO updates ("update_s"),
+    and on one device also the rollout alone ("rollout_s": environment, filter, actor and
+    critic forward passes) and the learner alone ("learn_s": GAE, the normalisers and the PPO
+    epochs on one rollout's trajectory)."""
     cfg = replace(cfg, devices=devices).validate()
     env = LandingEnv(sc, cfg.worlds // devices, safety, final_obs=True)
     algo = MAPPO(env, cfg, devices=devices)
     rs = algo.init(jax.random.key(cfg.seed))
     if cfg.init_actor:
         rs = rs.replace(learner=start_actor_from(Path(cfg.init_actor), rs.learner, env, cfg))
-    per_update = seconds_per_call(lambda r: (algo.iterate(r)[0],), (rs,), seconds, thread=True)
-    steps = cfg.worlds * cfg.rollout * sc.n_drones
-    out = {"devices": devices, "worlds": cfg.worlds, "rollout": cfg.rollout, "update_s": per_update,
-           "agent_steps_per_s": steps / per_update}
+    timers = {"update_s": StepTimer(lambda r: (algo.iterate(r)[0],), (rs,), thread=True)}
     if devices == 1:
-        # Where the time goes: the rollout alone (environment, filter, actor and critic
-        # forward passes) and the learner alone on one rollout's trajectory (GAE, the
-        # normalisers and the PPO epochs).
         # One program, timed and then run once more for the learner's trajectory: it keeps
         # the trajectory as an output, as the update consumes it.
         rollout = jax.jit(lambda lr, s, o, k: (algo.rollout(lr, s, o, k), jax.random.split(k)[0]))
@@ -43,12 +41,37 @@ def bench_throughput(sc: Scenario, cfg: TrainConfig, devices: int, seconds: floa
             ((s, o), _), k = rollout(lr, s, o, k)
             return lr, s, o, k
 
-        out["rollout_s"] = seconds_per_call(roll, (rs.learner, rs.env_state, rs.obs, rs.key), seconds / 2,
-                                            thread=True)
+        timers["rollout_s"] = StepTimer(roll, (rs.learner, rs.env_state, rs.obs, rs.key), thread=True)
         (_, traj), _ = rollout(rs.learner, rs.env_state, rs.obs, rs.key)
         learn = jax.jit(lambda lr, t, o, k: (algo.learn(lr, t, o, k)[0], t, o, jax.random.split(k)[0]))
-        out["learn_s"] = seconds_per_call(learn, (rs.learner, traj, rs.obs, rs.key), seconds / 2, thread=True)
-    return out
+        timers["learn_s"] = StepTimer(learn, (rs.learner, traj, rs.obs, rs.key), thread=True)
+    return timers
+
+
+def bench_throughput(sc: Scenario, cfg: TrainConfig, configs: list[tuple[str, int]], seconds: float,
+                     safety: SafetyConfig | None, rounds: int = 3) -> list[dict]:
+    """Agent-steps per second of each (critic, devices) in `configs`, timed in `rounds` rounds,
+    each round timing every configuration in turn for seconds / rounds (the rollout and the
+    learner alone half that each): one row per configuration, figures from the median round,
+    the best round's beside them."""
+    timers, windows = {}, {}
+    for critic, d in configs:
+        for name, timer in throughput_timers(sc, replace(cfg, critic=critic), d, safety).items():
+            timers[critic, d, name] = timer
+            windows[critic, d, name] = seconds / rounds / (1 if name == "update_s" else 2)
+    times = in_turns(timers, windows, rounds)
+    steps = cfg.worlds * cfg.rollout * sc.n_drones
+    rows = []
+    for critic, d in configs:
+        runs = times[critic, d, "update_s"]
+        row = {"critic": critic, "devices": d, "worlds": cfg.worlds, "rollout": cfg.rollout, "rounds": rounds,
+               "update_s": median(runs), "update_s_rounds": runs, "agent_steps_per_s": steps / median(runs),
+               "best_agent_steps_per_s": steps / min(runs)}
+        for name in ("rollout_s", "learn_s"):
+            if (critic, d, name) in times:
+                row[name] = median(times[critic, d, name])
+        rows.append(row)
+    return rows
 
 
 def smoothed_success(history: list[dict], window: int) -> float:
