@@ -110,6 +110,9 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["train", "--scenario", "single", "--init-actor", str(tmp_path / "nope"), "--out", str(run)]) == 2
     assert "no policy.json" in capsys.readouterr().err and not run.exists()  # nothing left behind
+    assert main(["train", "--scenario", "single", "--init-actor", "pretrained:nope", "--out", str(run)]) == 2
+    err = capsys.readouterr().err  # the error names the flag that was given
+    assert "error: --init-actor pretrained:nope: no such shipped policy" in err and not run.exists()
     assert main(["train", "--scenario", "single", "--set", "reward.bonus=1", "--out", str(run)]) == 2
     assert "--set reward.bonus: no field" in capsys.readouterr().err and not run.exists()
 

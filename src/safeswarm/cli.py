@@ -244,7 +244,7 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
         from safeswarm.policies.pretrained import policy_folder
         from safeswarm.train.run import check_init_actor
 
-        cfg = replace(cfg, init_actor=str(policy_folder(args.init_actor)))
+        cfg = replace(cfg, init_actor=str(policy_folder(args.init_actor, "--init-actor")))
         check_init_actor(cfg)
     safety = _safety(args.safety)
     start = f", actor from {args.init_actor}" if args.init_actor else ", fresh policy"
@@ -291,7 +291,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.init_actor:
         from safeswarm.policies.pretrained import policy_folder
 
-        overrides["init_actor"] = str(policy_folder(args.init_actor))
+        overrides["init_actor"] = str(policy_folder(args.init_actor, "--init-actor"))
     cfg = replace(cfg, **overrides).validate()
     out = Path(args.out or f"runs/{sc.name}-{cfg.algo}-{safety}-s{cfg.seed}")
     if cfg.algo in ("ppo", "td3"):

@@ -25,17 +25,19 @@ def available() -> list[str]:
     return sorted(p.name for p in base.iterdir() if (p / "policy.json").is_file()) if base.is_dir() else []
 
 
-def folder(name: str) -> Path:
+def folder(name: str, flag: str = "--policy") -> Path:
+    """The shipped policy NAME's folder; `flag` names the option that asked, for the error."""
     path = root() / name
     if not (path / "policy.json").is_file():
         known = ", ".join(available()) or "none installed"
-        raise SafeSwarmError(f"--policy {PREFIX}{name}: no such shipped policy; shipped: {known}")
+        raise SafeSwarmError(f"{flag} {PREFIX}{name}: no such shipped policy; shipped: {known}")
     return path
 
 
-def policy_folder(spec: str) -> Path:
-    """The folder a policy argument names: `pretrained:NAME` (shipped) or a run folder's path."""
-    return folder(spec.split(":", 1)[1]) if spec.startswith(PREFIX) else Path(spec)
+def policy_folder(spec: str, flag: str = "--policy") -> Path:
+    """The folder a policy argument names: `pretrained:NAME` (shipped) or a run folder's path;
+    `flag`: the option it came from, named in the error."""
+    return folder(spec.split(":", 1)[1], flag) if spec.startswith(PREFIX) else Path(spec)
 
 
 def origin(name: str) -> dict:
