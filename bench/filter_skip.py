@@ -31,7 +31,7 @@ def main() -> None:
     import jax.numpy as jnp
 
     import safeswarm.safety.filter as filt
-    from safeswarm.bench.timing import StepTimer, in_turns
+    from safeswarm.bench.timing import StepTimer, ab_lines, in_turns
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.policies.pretrained import policy_folder
     from safeswarm.safety import qp
@@ -79,10 +79,7 @@ def main() -> None:
     gap = float(jnp.max(jnp.abs(outs["as shipped"] - outs["before"])))
     print(f"one rollout ({cfg.rollout} steps x {cfg.worlds} worlds), static, actor {args.policy}, filter on, "
           f"1 device; largest reward difference between the two in the first rollout: {gap:.1e}")
-    for name, t in times.items():
-        print(f"  {name:>10}: " + ", ".join(f"{x:.2f}" for x in t) + f" s  (best {n / min(t):,.0f} agent-steps/s)")
-    ratios = [b / s for s, b in zip(times["as shipped"], times["before"])]
-    print("  before / as shipped, each turn: " + ", ".join(f"{x:.2f}x" for x in ratios))
+    print("\n".join(ab_lines(times, n, "as shipped", "before")))
 
 
 if __name__ == "__main__":

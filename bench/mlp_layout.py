@@ -30,7 +30,7 @@ def main() -> None:
     import jax
 
     import safeswarm.train.networks as networks
-    from safeswarm.bench.timing import seconds_per_call
+    from safeswarm.bench.timing import StepTimer, ab_lines, in_turns
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.safety.barriers import SafetyConfig
     from safeswarm.scenario.builtins import BUILTINS
@@ -58,21 +58,14 @@ def main() -> None:
             algo = MAPPO(LandingEnv(sc, cfg.worlds // args.devices, SafetyConfig(), final_obs=True), cfg,
                          devices=args.devices)
             rs = algo.init(jax.random.key(cfg.seed))
-            step = lambda r, a=algo: (a.iterate(r)[0],)  # noqa: E731
-            seconds_per_call(step, (rs,), 0.0, thread=True)
-            steps[name] = (step, rs)
+            steps[name] = StepTimer(lambda r, a=algo: (a.iterate(r)[0],), (rs,), thread=True)
+            steps[name](0.0)  # traced while MLP is this variant's
     finally:
         networks.MLP = shipped
-    times = {name: [] for name in steps}
-    for _ in range(args.repeats):
-        for name, (step, rs) in steps.items():
-            times[name].append(seconds_per_call(step, (rs,), args.seconds, thread=True))
+    times = in_turns(steps, {name: args.seconds for name in steps}, args.repeats)
     n = cfg.worlds * cfg.rollout * sc.n_drones
     print(f"one MAPPO update, static, {args.critic} critic, {args.devices} device(s), filter on:")
-    for name, t in times.items():
-        print(f"  {name:>9}: " + ", ".join(f"{x:.2f}" for x in t) + f" s  (best {n / min(t):,.0f} agent-steps/s)")
-    ratios = [k / r for r, k in zip(times["rows"], times["kept axes"])]
-    print("  kept axes / rows, each turn: " + ", ".join(f"{x:.2f}x" for x in ratios))
+    print("\n".join(ab_lines(times, n, "rows", "kept axes")))
 
 
 if __name__ == "__main__":

@@ -59,3 +59,13 @@ def in_turns(timers: dict, windows: dict, rounds: int) -> dict:
         for name, timer in timers.items():
             times[name].append(timer(windows[name]))
     return times
+
+
+def ab_lines(times: dict, agent_steps: int, faster: str, slower: str) -> list[str]:
+    """The report of an A/B timed with `in_turns`: each variant's seconds per call in every
+    turn (with its best agent-steps/s, for `agent_steps` a call), then slower / faster per turn."""
+    width = max(len(name) for name in times)
+    lines = [f"  {name:>{width}}: " + ", ".join(f"{x:.2f}" for x in t) + f" s  (best {agent_steps / min(t):,.0f} "
+             "agent-steps/s)" for name, t in times.items()]
+    ratios = [b / a for a, b in zip(times[faster], times[slower])]
+    return lines + [f"  {slower} / {faster}, each turn: " + ", ".join(f"{x:.2f}x" for x in ratios)]
