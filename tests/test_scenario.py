@@ -113,6 +113,13 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
     assert main(["train", "--scenario", "single", "--init-actor", "pretrained:nope", "--out", str(run)]) == 2
     err = capsys.readouterr().err  # the error names the flag that was given
     assert "error: --init-actor pretrained:nope: no such shipped policy" in err and not run.exists()
+    # An actor of other sizes (rejax's TD3: 64 x 64) is refused before anything is built or printed.
+    assert main(["train", "--scenario", "single", "--init-actor", "pretrained:td3", "--out", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "its actor has hidden [64, 64]" in err and not run.exists()
+    assert main(["bench", "train", "--scenario", "single", "--init-actor", "pretrained:td3"]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("\n") == 1 and "its actor has hidden [64, 64]" in err
     assert main(["train", "--scenario", "single", "--set", "reward.bonus=1", "--out", str(run)]) == 2
     assert "--set reward.bonus: no field" in capsys.readouterr().err and not run.exists()
 

@@ -54,9 +54,7 @@ def start_actor_from(folder: Path, learner, env: LandingEnv, cfg: TrainConfig):
     from safeswarm.policies.learned import read_policy
 
     tree, meta = read_policy(folder, env)
-    if tuple(meta["hidden"]) != tuple(cfg.hidden) or bool(meta["barriernet"]) != cfg.barriernet:
-        raise SafeSwarmError(f"init_actor {folder}: its actor has hidden {meta['hidden']} and barriernet "
-                             f"{meta['barriernet']}; this run needs {list(cfg.hidden)} and {cfg.barriernet}")
+    _refuse_other_actor(folder, meta, cfg)
     tree = ignoring_unseen_inputs(tree)  # the optimiser starts afresh
     return learner.replace(params=learner.params.replace(actor=tree["actor"]), obs_stats=tree["obs_stats"])
 
@@ -76,10 +74,29 @@ def ignoring_unseen_inputs(tree: dict) -> dict:
     return {**tree, "actor": actor, "obs_stats": stats}
 
 
+def _refuse_other_actor(folder, meta: dict, cfg: TrainConfig) -> None:
+    if tuple(meta.get("hidden", ())) != tuple(cfg.hidden) or bool(meta.get("barriernet")) != cfg.barriernet:
+        raise SafeSwarmError(f"init_actor {folder}: its actor has hidden {meta.get('hidden')} and barriernet "
+                             f"{meta.get('barriernet')}; this run needs {list(cfg.hidden)} and {cfg.barriernet}")
+
+
 def check_init_actor(cfg: TrainConfig) -> None:
-    """Refuse a start policy that is not there, before anything is built or written."""
-    if cfg.init_actor and not (Path(cfg.init_actor) / "policy.json").is_file():
+    """Refuse a start policy that is not there, or (MAPPO, IPPO, marlander: an actor of the
+    config's sizes) whose actor has other sizes, before anything is built or written; its
+    arrays are read, and checked against the scenario, once the environment is built. (rejax's
+    learners check their own sizes: TD3's actor is 64 x 64 whatever the config says.)"""
+    if not cfg.init_actor:
+        return
+    path = Path(cfg.init_actor) / "policy.json"
+    if not path.is_file():
         raise SafeSwarmError(f"init_actor {cfg.init_actor}: no policy.json there (a run folder or pretrained:NAME)")
+    if cfg.algo in ("ppo", "td3"):
+        return
+    try:
+        meta = json.loads(path.read_text())
+    except ValueError as e:
+        raise SafeSwarmError(f"{path}: not readable ({e})") from None
+    _refuse_other_actor(cfg.init_actor, meta if isinstance(meta, dict) else {}, cfg)
 
 
 def prepare_folder(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path) -> None:
