@@ -50,8 +50,7 @@ def main() -> None:
     env = LandingEnv(sc, cfg.worlds, SafetyConfig(), final_obs=True)
     algo = MAPPO(env, cfg)
     rs = algo.init(jax.random.key(cfg.seed))
-    (_, traj), _ = jax.jit(lambda lr, s, o, k: (algo.rollout(lr, s, o, k), 0))(rs.learner, rs.env_state, rs.obs,
-                                                                              rs.key)
+    _, traj = jax.jit(algo.rollout)(rs.learner, rs.env_state, rs.obs, rs.key)
     learn = jax.jit(lambda lr, t, o, k: (algo.learn(lr, t, o, k)[0], t, o, jax.random.split(k)[0]))
 
     agent_rows = cfg.worlds * cfg.rollout * sc.n_drones

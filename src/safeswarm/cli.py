@@ -278,7 +278,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from safeswarm.scenario import load, with_fields
-    from safeswarm.train.config import TrainConfig, train_variant
+    from safeswarm.train.config import SINGLE_AGENT, TrainConfig, train_variant
     from safeswarm.train.run import train
     from safeswarm.world.layout import check_feasible
 
@@ -294,7 +294,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         overrides["init_actor"] = str(policy_folder(args.init_actor, "--init-actor"))
     cfg = replace(cfg, **overrides).validate()
     out = Path(args.out or f"runs/{sc.name}-{cfg.algo}-{safety}-s{cfg.seed}")
-    if cfg.algo in ("ppo", "td3"):
+    if cfg.algo in SINGLE_AGENT:
         from safeswarm.train.baselines import check_single_agent, train_single_agent
 
         check_single_agent(sc, cfg)

@@ -35,11 +35,10 @@ from safeswarm.files import write_text_atomic
 from safeswarm.safety.barriers import SafetyConfig
 from safeswarm.scenario.spec import Scenario
 from safeswarm.train import checkpoint
-from safeswarm.train.config import TrainConfig
+from safeswarm.train.config import SINGLE_AGENT, TrainConfig
 from safeswarm.train.networks import ACTOR_INPUT
 from safeswarm.train.normalize import RunningStats
 
-SINGLE_AGENT = ("ppo", "td3")
 EVAL_EPISODES = 256
 
 

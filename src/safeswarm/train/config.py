@@ -7,6 +7,8 @@ from dataclasses import asdict, dataclass, fields
 from safeswarm.errors import SafeSwarmError
 
 ALGOS = ("mappo", "ippo", "marlander", "ppo", "td3")
+SINGLE_AGENT = ("ppo", "td3")
+"""rejax's single-agent learners (`train.baselines`); the others are MAPPO's (`train.mappo`)."""
 CRITICS = ("agent", "world")
 ACTION_FRAMES = ("pad", "world")
 MARLANDER_MAX_SPEED = 3.0

@@ -29,7 +29,7 @@ from safeswarm.safety.barriers import SafetyConfig
 from safeswarm.scenario import to_dict
 from safeswarm.scenario.spec import Scenario
 from safeswarm.train import checkpoint
-from safeswarm.train.config import TrainConfig
+from safeswarm.train.config import SINGLE_AGENT, TrainConfig
 from safeswarm.train.mappo import MAPPO, METRICS
 from safeswarm.train.networks import ACTOR_INPUT
 
@@ -90,13 +90,8 @@ def check_init_actor(cfg: TrainConfig) -> None:
     path = Path(cfg.init_actor) / "policy.json"
     if not path.is_file():
         raise SafeSwarmError(f"init_actor {cfg.init_actor}: no policy.json there (a run folder or pretrained:NAME)")
-    if cfg.algo in ("ppo", "td3"):
-        return
-    try:
-        meta = json.loads(path.read_text())
-    except ValueError as e:
-        raise SafeSwarmError(f"{path}: not readable ({e})") from None
-    _refuse_other_actor(cfg.init_actor, meta if isinstance(meta, dict) else {}, cfg)
+    if cfg.algo not in SINGLE_AGENT:
+        _refuse_other_actor(cfg.init_actor, checkpoint.read_meta(Path(cfg.init_actor), "policy"), cfg)
 
 
 def prepare_folder(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path) -> None:
