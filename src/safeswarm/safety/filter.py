@@ -78,7 +78,7 @@ def filter_velocity(xp, cfg: SafetyConfig, lim: Limits, pos, u_nominal, solids: 
     it, no such limit). flying (...,): drones whose command is flown; the others' (landed or
     crashed drones, whose command the world ignores) are only clipped to the box, not solved.
     `differentiable` solves every problem of the batch (JAX can then differentiate through it)
-    instead of only those whose nominal command breaks a barrier (same answers, faster).
+    instead of only those whose command, clipped to the box, breaks a barrier (same answers, faster).
     """
     if alpha is None:
         alpha = xp.broadcast_to(xp.asarray(cfg.alphas()), u_nominal.shape)
