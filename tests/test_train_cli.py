@@ -92,13 +92,14 @@ def test_marlander_trains_without_the_safety_layer_at_its_own_speed(tmp_path):
 def test_bench_train_times_each_critic_and_the_rollout_and_learner_alone(tmp_path):
     out = tmp_path / "bench.json"
     p = _cli("bench", "train", "--scenario", "single", "--worlds", "16", "--seconds", "0.5", "--devices", "1",
-             "--critic", "agent", "world", "--init-actor", "pretrained:single", "--rounds", "2", "--json", str(out))
+             "--critic", "agent", "world", "--epochs", "2", "--init-actor", "pretrained:single", "--rounds", "2",
+             "--json", str(out))
     stdout, err = p.communicate(timeout=600)
     assert p.returncode == 0, err.decode()[-2000:]
     result = json.loads(out.read_text())
     assert result["init_actor"] == "pretrained:single"
     rows = result["throughput"]
-    assert [r["critic"] for r in rows] == ["agent", "world"]
+    assert [r["critic"] for r in rows] == ["agent", "world"] and [r["epochs"] for r in rows] == [2, 2]
     for r in rows:
         assert r["agent_steps_per_s"] == r["worlds"] * r["rollout"] * 1 / r["update_s"]
         # Two rounds, each configuration timed in each: the headline is their median, the best beside it.
@@ -107,5 +108,5 @@ def test_bench_train_times_each_critic_and_the_rollout_and_learner_alone(tmp_pat
         assert 0 < r["rollout_s"] and 0 < r["learn_s"] and 0 < r["update_s"]
     printed = stdout.decode()
     assert "actor from pretrained:single" in printed
-    assert "agent critic, 1 device(s)" in printed and "world critic, 1 device(s)" in printed
+    assert "agent critic, 1 device(s), 2 epochs" in printed and "world critic, 1 device(s), 2 epochs" in printed
     assert printed.count("rollout alone") == 2 and printed.count("learner alone") == 2

@@ -264,19 +264,19 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
     print(f"training throughput, {sc.name} ({sc.n_drones} drones), MAPPO, safety {args.safety}, "
           f"{cfg.worlds} worlds x {cfg.rollout} steps per update{start}; every configuration timed in "
           f"turns, {args.rounds} round(s) of {args.seconds / args.rounds:.0f} s, median round (best round)", flush=True)
-    configs = [(critic, d) for critic in args.critic for d in args.devices]
+    configs = [(critic, d, e) for critic in args.critic for e in args.epochs or [cfg.epochs] for d in args.devices]
     rows = bench_throughput(sc, cfg, configs, args.seconds, safety, rounds=args.rounds)
     for r in rows:
         ratio = "" if r is rows[0] else f"  ({r['agent_steps_per_s'] / rows[0]['agent_steps_per_s']:.2f}x)"
         split = (f"; rollout alone {r['rollout_s']:.2f} s, learner alone {r['learn_s']:.2f} s"
                  if "rollout_s" in r else "")
-        print(f"  {r['critic']} critic, {r['devices']} device(s): {r['update_s']:.2f} s per update = "
-              f"{r['agent_steps_per_s']:,.0f} agent-steps/s ({r['best_agent_steps_per_s']:,.0f})" + ratio + split,
-              flush=True)
+        print(f"  {r['critic']} critic, {r['devices']} device(s), {r['epochs']} epochs: "
+              f"{r['update_s']:.2f} s per update = {r['agent_steps_per_s']:,.0f} agent-steps/s "
+              f"({r['best_agent_steps_per_s']:,.0f})" + ratio + split, flush=True)
     result = {"scenario": sc.name, "safety": args.safety, "init_actor": args.init_actor, "throughput": rows}
     if args.target is not None:
         tt = time_to_target(sc, replace(cfg, critic=args.critic[0], devices=max(args.devices),
-                                        updates=args.max_updates), safety,
+                                        epochs=configs[0][2], updates=args.max_updates), safety,
                             args.target, progress=not args.quiet)
         result["time_to_target"] = tt
         verdict = "reached" if tt["reached"] else "NOT reached"
@@ -565,6 +565,9 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--critic", choices=["agent", "world"], nargs="+", default=["agent", "world"],
                     help="MAPPO critics to time, each on every device count; --target trains with the "
                          "first (default: agent world)")
+    bt.add_argument("--epochs", type=_positive_int, nargs="+",
+                    help="PPO passes over each rollout to time, each with every critic and device count; "
+                         "--target trains with the first (default: train's, 4)")
     bt.add_argument("--init-actor", metavar="POLICY",
                     help="start the actor from this policy (pretrained:NAME or a run folder): a trained "
                          "policy's flights make the filter and the resets work as in a real run, which a "

@@ -34,14 +34,13 @@ class Method:
     label: str
     policy: str  # policy name; {scenario} is replaced by the scenario's name
     safety: str  # cbf | none
-    max_speed: float | None = None  # the method's own speed limit (MARLander flies at up to 3 m/s)
     scenarios: tuple[str, ...] = SCENARIOS
 
 
 METHODS = (
     Method("safeswarm", "SafeSwarm (MAPPO + safety layer)", "pretrained:{scenario}", "cbf"),
-    Method("marlander", "MARLander-style MARL (no safety layer, 3 m/s)", "pretrained:marlander-{scenario}", "none",
-           max_speed=3.0),
+    # Flown at the speed limit it learned (3 m/s, in its policy.json), as `eval` flies it.
+    Method("marlander", "MARLander-style MARL (no safety layer, 3 m/s)", "pretrained:marlander-{scenario}", "none"),
     # Single-agent learners (rejax), trained on one drone among obstacles (`obstacles`), one
     # copy per drone; "+ barrier" trained and flown through the safety layer.
     Method("ppo", "PPO (single-agent, per drone)", "pretrained:ppo", "none"),
@@ -91,16 +90,25 @@ class Plan:
         return dict(self.trained).get(spec, spec)
 
 
-def _method_env(method: Method, name: str, worlds: int):
-    """Scenario `name` as `method` flies it (its speed limit, its safety layer or none), `worlds` at once."""
+def _flown_speed(name: str, policy: str) -> float:
+    """The speed limit `policy` flies scenario `name` at: a learned policy's own (what it
+    trained with, as `eval` flies it), else the scenario's."""
+    from safeswarm.policies import as_flown
+    from safeswarm.scenario import load
+
+    return as_flown(load(name), policy).max_speed
+
+
+def _method_env(safety: str, name: str, max_speed: float, worlds: int):
+    """Scenario `name` flown at `max_speed` with the safety layer (`safety` cbf) or without, `worlds` at once."""
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.safety import SafetyConfig
     from safeswarm.scenario import load
 
     sc = load(name)
-    if method.max_speed is not None:
-        sc = replace(sc, max_speed=method.max_speed).validate()
-    return LandingEnv(sc, worlds, SafetyConfig() if method.safety == "cbf" else None)
+    if max_speed != sc.max_speed:
+        sc = replace(sc, max_speed=max_speed).validate()
+    return LandingEnv(sc, worlds, SafetyConfig() if safety == "cbf" else None)
 
 
 def _rows_task(name: str, members: tuple[tuple[Method, str], ...], plan: Plan, keep: int = 0,
@@ -118,7 +126,8 @@ def _rows_task(name: str, members: tuple[tuple[Method, str], ...], plan: Plan, k
     from safeswarm.runtime import release_compiled_programs_if_crowded
 
     release_compiled_programs_if_crowded()
-    env = _method_env(members[0][0], name, worlds_per_device(min(plan.batch, plan.episodes), plan.devices))
+    env = _method_env(members[0][0].safety, name, _flown_speed(name, members[0][1]),
+                      worlds_per_device(min(plan.batch, plan.episodes), plan.devices))
     out = []
     for (_, policy), act in zip(members, one_program([resolve(policy, env) for _, policy in members])):
         metrics, frames = run_recorded(env, act, plan.episodes, plan.seed, keep, progress, plan.devices)
@@ -245,7 +254,7 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
             policy = plan.policy(m.policy.format(scenario=name))
             slots.append(Row(m, name, note=policy if _available(policy) else f"not shipped ({policy})"))
             if _available(policy):
-                groups.setdefault((name, m.safety, m.max_speed), []).append(len(slots) - 1)
+                groups.setdefault((name, m.safety, _flown_speed(name, policy)), []).append(len(slots) - 1)
     cost = {"static": 1.0, "moving": 1.0, "crowd": 2.0}
     tasks: list[tuple[float, str, tuple]] = []  # (estimated cost, label, (kind, argument)): longest first
     for key, members in groups.items():
