@@ -172,15 +172,15 @@ def test_without_safeswarm_the_figures_show_the_best_row(tmp_path):
 def test_the_suite_flies_each_policy_at_the_speed_limit_it_learned(tmp_path):
     # One source for the speed: the policy's own policy.json (MARLander-style: 3 m/s), as `eval`
     # flies it; a retrained copy of the policy (a run folder) is read the same way.
-    assert suite._flown_speed("static", "pretrained:marlander-static") == 3.0
-    assert suite._flown_speed("static", "pretrained:static") == 1.0
-    assert suite._flown_speed("static", "apf") == 1.0
+    assert suite._flown("static", "pretrained:marlander-static").max_speed == 3.0
+    assert suite._flown("static", "pretrained:static").max_speed == 1.0
+    assert suite._flown("static", "apf").max_speed == 1.0
     from safeswarm.policies.pretrained import policy_folder
 
     run = tmp_path / "run"
     shutil.copytree(policy_folder("pretrained:static"), run)
     meta = json.loads((run / "policy.json").read_text())
     (run / "policy.json").write_text(json.dumps({**meta, "max_speed": 2.0}))
-    assert suite._flown_speed("static", str(run)) == 2.0
-    env = suite._method_env("none", "static", 2.0, 4)
+    assert suite._flown("static", str(run)).max_speed == 2.0
+    env = suite._method_env("none", suite._flown("static", str(run)), 4)
     assert env.scenario.max_speed == 2.0 and env.safety is None

@@ -90,24 +90,20 @@ class Plan:
         return dict(self.trained).get(spec, spec)
 
 
-def _flown_speed(name: str, policy: str) -> float:
-    """The speed limit `policy` flies scenario `name` at: a learned policy's own (what it
-    trained with, as `eval` flies it), else the scenario's."""
+def _flown(name: str, policy: str):
+    """Scenario `name` as `policy` flies it (`policies.as_flown`: a learned policy at the speed
+    limit it trained with, as `eval` flies it; others at the scenario's)."""
     from safeswarm.policies import as_flown
     from safeswarm.scenario import load
 
-    return as_flown(load(name), policy).max_speed
+    return as_flown(load(name), policy)
 
 
-def _method_env(safety: str, name: str, max_speed: float, worlds: int):
-    """Scenario `name` flown at `max_speed` with the safety layer (`safety` cbf) or without, `worlds` at once."""
+def _method_env(safety: str, sc, worlds: int):
+    """Scenario `sc` with the safety layer (`safety` cbf) or without, `worlds` at once."""
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.safety import SafetyConfig
-    from safeswarm.scenario import load
 
-    sc = load(name)
-    if max_speed != sc.max_speed:
-        sc = replace(sc, max_speed=max_speed).validate()
     return LandingEnv(sc, worlds, SafetyConfig() if safety == "cbf" else None)
 
 
@@ -126,7 +122,7 @@ def _rows_task(name: str, members: tuple[tuple[Method, str], ...], plan: Plan, k
     from safeswarm.runtime import release_compiled_programs_if_crowded
 
     release_compiled_programs_if_crowded()
-    env = _method_env(members[0][0].safety, name, _flown_speed(name, members[0][1]),
+    env = _method_env(members[0][0].safety, _flown(name, members[0][1]),
                       worlds_per_device(min(plan.batch, plan.episodes), plan.devices))
     out = []
     for (_, policy), act in zip(members, one_program([resolve(policy, env) for _, policy in members])):
@@ -254,7 +250,7 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
             policy = plan.policy(m.policy.format(scenario=name))
             slots.append(Row(m, name, note=policy if _available(policy) else f"not shipped ({policy})"))
             if _available(policy):
-                groups.setdefault((name, m.safety, _flown_speed(name, policy)), []).append(len(slots) - 1)
+                groups.setdefault((name, m.safety, _flown(name, policy).max_speed), []).append(len(slots) - 1)
     cost = {"static": 1.0, "moving": 1.0, "crowd": 2.0}
     tasks: list[tuple[float, str, tuple]] = []  # (estimated cost, label, (kind, argument)): longest first
     for key, members in groups.items():
