@@ -33,6 +33,11 @@ def _out_folder(path: str) -> Path:
     return out
 
 
+def _devices_for(cores: int, worlds: int) -> int:
+    """The most devices, at most `cores`, that share `worlds` evenly."""
+    return max(d for d in range(1, max(cores, 1) + 1) if worlds % d == 0)
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -299,12 +304,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     check_feasible(sc)
     cfg = TrainConfig(algo=args.algo, seed=args.seed)
     overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "epochs", "minibatches",
-                                               "action_frame", "checkpoint_every", "devices", "init_actor", "critic")
+                                               "action_frame", "checkpoint_every", "devices", "init_actor", "critic",
+                                               "curriculum", "patience")
                  if getattr(args, k) is not None}
+    if args.algo in SINGLE_AGENT:
+        overrides.setdefault("updates", SINGLE_AGENT_UPDATES)
     if args.init_actor:
         from safeswarm.policies.pretrained import policy_folder
 
         overrides["init_actor"] = str(policy_folder(args.init_actor, "--init-actor"))
+        overrides.setdefault("curriculum", False)  # the start policy is the curriculum
     cfg = replace(cfg, **overrides).validate()
     out = Path(args.out or f"runs/{sc.name}-{cfg.algo}-{safety}-s{cfg.seed}")
     if cfg.algo in SINGLE_AGENT:
@@ -313,7 +322,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         check_single_agent(sc, cfg)
         history = train_single_agent(sc, cfg, _safety(safety), out, progress=not args.quiet)
     else:
-        history = train(sc, cfg, _safety(safety), out, progress=not args.quiet)
+        print(f"train {sc.name}: {cfg.algo}, safety {safety}, {cfg.worlds} worlds x {cfg.rollout} steps per update "
+              f"on {cfg.devices} device(s), seed {cfg.seed}, into {out}", flush=True)
+        history = train(sc, cfg, _safety(safety), out, progress=not args.quiet,
+                        announce=lambda text: print(text, flush=True))
     scored = [h for h in history if "success_rate" in h]
     if scored:
         last = scored[-1]
@@ -325,6 +337,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     which = f", update {kept['update']}: {kept['selected']}" if "selected" in kept else ""
     print(f"policy: {out / 'policy.json'}{which} (evaluate with --policy {out})")
     return 0
+
+
+SINGLE_AGENT_UPDATES = 200
+"""--updates for rejax's PPO and TD3 when not given (theirs have no curriculum or early end)."""
 
 
 def cmd_deploy(args: argparse.Namespace) -> int:
@@ -485,7 +501,16 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--out", help="run folder (default: runs/SCENARIO-ALGO-SAFETY-sSEED)")
     tr.add_argument("--worlds", type=_positive_int, help="environments at once (default: 1024)")
     tr.add_argument("--rollout", type=_positive_int, help="steps per world per update (default: 16)")
-    tr.add_argument("--updates", type=_positive_int, help="updates (default: 200)")
+    tr.add_argument("--updates", type=_positive_int,
+                    help="the budget: updates in all, over every stage (default: 2000; the run usually ends "
+                         "earlier, see --patience; ppo and td3: 200)")
+    tr.add_argument("--curriculum", action=argparse.BooleanOptionalAction,
+                    help="success-gated stages from one drone near its pad to the scenario: solo, swarm "
+                         "(still pads, no people), the scenario (default: on, off with --init-actor)")
+    tr.add_argument("--patience", type=int,
+                    help="updates of the last stage without a better training success or touchdown error before "
+                         "the learning rate drops to a third (twice), then the run ends; 0: the whole budget "
+                         "(default: 40)")
     tr.add_argument("--lr", type=float, help="learning rate (default: 1e-3)")
     tr.add_argument("--action-frame", choices=["pad", "world"],
                     help="pad: the policy's velocity is relative to its pad's, so it keeps up with moving pads; "
@@ -497,8 +522,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--minibatches", type=_positive_int, help="minibatches per pass (default: 4)")
     tr.add_argument("--checkpoint-every", type=_positive_int, help="updates between checkpoints (default: 10)")
     tr.add_argument("--devices", type=_positive_int,
-                    help="XLA host devices sharing the worlds, data parallel (default: 1; 2 on a 2-core CPU "
-                         "was 1.44x faster in `safeswarm bench train`)")
+                    help="XLA host devices sharing the worlds, data parallel (default: every core this "
+                         "process may use, at most the largest divisor of --worlds)")
     tr.add_argument("--init-actor", help="start the actor from this policy (run folder or pretrained:NAME): "
                                          "a curriculum, e.g. single, then static; ppo and td3 start "
                                          "from a policy of their own learner")
@@ -609,6 +634,10 @@ def main(argv: list[str] | None = None) -> int:
     from safeswarm.runtime import configure_jax
 
     devices = getattr(args, "devices", None)
+    if args.func is cmd_train and devices is None:
+        from safeswarm.runtime import usable_cores
+
+        devices = args.devices = _devices_for(usable_cores(), args.worlds or 1024)
     configure_jax(host_devices=max(devices) if isinstance(devices, list) else devices)
     try:
         return args.func(args)

@@ -38,6 +38,14 @@ def _machine_tag() -> str:
     return hashlib.sha256(f"{platform.machine()} {flags}".encode()).hexdigest()[:12]
 
 
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask; all of them where there is none)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
 def configure_jax(host_devices: int | None = None) -> None:
     """Enable the persistent compilation cache; optionally split the CPU into host devices."""
     if host_devices is not None and host_devices > 1:

@@ -30,8 +30,9 @@ class TrainConfig:
     """Environments stepped at once."""
     rollout: int = 16
     """Policy steps per world between updates."""
-    updates: int = 200
-    """Rollout + update iterations."""
+    updates: int = 2000
+    """The budget: rollout + update iterations in all, over every curriculum stage. A run
+    usually ends earlier, once its last stage stops improving (`patience`)."""
     epochs: int = 4
     minibatches: int = 4
     lr: float = 1e-3
@@ -58,6 +59,17 @@ class TrainConfig:
     devices: int = 1
     """XLA host devices sharing the worlds (data parallel; 2 uses both cores of a 2-core CPU)."""
     seed: int = 0
+    curriculum: bool = True
+    """Success-gated stages from a solo flight near the pad to the scenario (`train.curriculum`);
+    off: the scenario from the first update."""
+    gate: float = 0.9
+    """Training success rate, averaged over `gate_window` updates, that moves to the next stage."""
+    gate_window: int = 5
+    patience: int = 40
+    """Updates of the last stage without a new best training success or touchdown error before
+    the learning rate drops to a third (`lr_drops` times) and then the run ends; 0: run the
+    whole budget."""
+    lr_drops: int = 2
     init_actor: str = ""
     """A policy folder (a run, or a shipped policy's) whose actor and observation normaliser this
     run starts from — a curriculum: learn `single`, then start `static` from it. The critic
@@ -74,6 +86,13 @@ class TrainConfig:
         if (self.worlds // self.devices * self.rollout) % self.minibatches:
             raise SafeSwarmError(f"minibatches: must divide worlds / devices x rollout "
                                  f"({self.worlds // self.devices * self.rollout})")
+        if not 0 < self.gate <= 1:
+            raise SafeSwarmError(f"gate: must be in (0, 1] (got {self.gate})")
+        if self.gate_window < 1:
+            raise SafeSwarmError(f"gate_window: must be >= 1 (got {self.gate_window})")
+        for f in ("patience", "lr_drops"):
+            if getattr(self, f) < 0:
+                raise SafeSwarmError(f"{f}: must be >= 0 (got {getattr(self, f)})")
         for f in ("lr", "clip", "max_grad_norm"):
             if not getattr(self, f) > 0:
                 raise SafeSwarmError(f"{f}: must be > 0 (got {getattr(self, f)})")

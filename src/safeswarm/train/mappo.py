@@ -27,7 +27,7 @@ from safeswarm.train.normalize import RunningStats
 
 N_GAINS = 3  # class-K gains per constraint kind, when the actor emits them
 METRICS = ("reward", "value_loss", "policy_loss", "entropy", "episodes", "success_rate", "collision_rate",
-           "intervention_rate", "drone_landing_rate")
+           "intervention_rate", "drone_landing_rate", "precision_cm")
 
 
 @struct.dataclass
@@ -170,16 +170,19 @@ class MAPPO:
         return fn(key)
 
     @partial(jax.jit, static_argnums=0)
-    def _iterate_one(self, rs: RunnerState) -> tuple[RunnerState, dict]:
-        return self._iterate(rs)
+    def _iterate_one(self, rs: RunnerState, lr_scale: Array) -> tuple[RunnerState, dict]:
+        return self._iterate(rs, lr_scale)
 
-    def iterate(self, rs: RunnerState) -> tuple[RunnerState, dict]:
+    def iterate(self, rs: RunnerState, lr_scale: float = 1.0) -> tuple[RunnerState, dict]:
+        """One rollout and update; `lr_scale` multiplies the learning rate (an argument, not a
+        constant of the program, so a schedule does not recompile it)."""
+        scale = jnp.asarray(lr_scale, jnp.float32)
         if self.devices == 1:
-            return self._iterate_one(rs)
+            return self._iterate_one(rs, scale)
         if not hasattr(self, "_iterate_many"):
             out = jax.eval_shape(self._iterate_one_shape, rs)
-            self._iterate_many = self._sharded(self._iterate, rs, out)
-        return self._iterate_many(rs)
+            self._iterate_many = self._sharded(lambda a: self._iterate(*a), (rs, scale), out)
+        return self._iterate_many((rs, scale))
 
     def _iterate_one_shape(self, rs):
         # Shapes of one iteration's output in the global view: the same as its input for the
@@ -203,19 +206,21 @@ class MAPPO:
                        logp=gaussian_log_prob(z, mean, log_std), value=v, reward=reward,
                        terminal=info.agent_done, done=done, truncated=info.truncated, final_value=v_final,
                        success=info.final.success, collided=jnp.any(info.final.collisions, -1),
+                       touched=info.final.landed, error=jnp.where(info.final.landed, info.final.error, 0.0),
                        intervened=info.filtered.changed & obs.active, landed=info.agent_landed)
             return (s, nxt), out
 
         return jax.lax.scan(step, (env_state, obs), jax.random.split(key, cfg.rollout))
 
-    def _iterate(self, rs: RunnerState) -> tuple[RunnerState, dict]:
+    def _iterate(self, rs: RunnerState, lr_scale: Array | float = 1.0) -> tuple[RunnerState, dict]:
         key, k_roll, k_upd = jax.random.split(rs.key, 3)
         k_roll, k_upd = self._local_key(k_roll), self._local_key(k_upd)
         (env_state, obs), traj = self.rollout(rs.learner, rs.env_state, rs.obs, k_roll)
-        learner, metrics = self.learn(rs.learner, traj, obs, k_upd)
+        learner, metrics = self.learn(rs.learner, traj, obs, k_upd, lr_scale)
         return RunnerState(learner=learner, env_state=env_state, obs=obs, key=key, update=rs.update + 1), metrics
 
-    def learn(self, lr: "Learner", traj: dict, obs: Observation, k_upd: Array) -> tuple["Learner", dict]:
+    def learn(self, lr: "Learner", traj: dict, obs: Observation, k_upd: Array,
+              lr_scale: Array | float = 1.0) -> tuple["Learner", dict]:
         """The PPO update on one rollout's trajectory (`obs`: the observation after it, for
         the bootstrap): GAE, the normalisers, `epochs` passes of minibatch steps, and the
         rollout's metrics. Pure; `bench train` times it alone."""
@@ -270,6 +275,7 @@ class MAPPO:
                 (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb)
                 grads = self._mean(grads)
                 updates, opt_state = self.tx.update(grads, opt_state, params)
+                updates = jax.tree.map(lambda u: u * lr_scale, updates)  # Adam: the same as a smaller lr
                 return (optax.apply_updates(params, updates), opt_state), aux
 
             return jax.lax.scan(minibatch, (params, opt_state), perm)
@@ -292,6 +298,10 @@ class MAPPO:
             "intervention_rate": t(jnp.sum(traj["intervened"])) / flown,
             # Of the drones whose flight ended in this rollout, the share that landed.
             "drone_landing_rate": t(jnp.sum(traj["landed"])) / jnp.maximum(t(jnp.sum(traj["terminal"])), 1),
+            # Mean touchdown error of the drones that landed in the episodes ended here; NaN if none.
+            "precision_cm": 100 * t(jnp.sum(traj["error"] * ended[..., None]))
+            / jnp.where(t(jnp.sum(traj["touched"] * ended[..., None])) > 0,
+                        t(jnp.sum(traj["touched"] * ended[..., None])), jnp.nan),
         }
         metrics = {k: metrics[k].astype(jnp.float32) for k in METRICS}
         return Learner(params=params, opt_state=opt_state, obs_stats=obs_stats, critic_stats=critic_stats,

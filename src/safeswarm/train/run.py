@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import time
 from pathlib import Path
 
@@ -28,7 +29,7 @@ from safeswarm.files import write_text_atomic
 from safeswarm.safety.barriers import SafetyConfig
 from safeswarm.scenario import to_dict
 from safeswarm.scenario.spec import Scenario
-from safeswarm.train import checkpoint
+from safeswarm.train import checkpoint, curriculum
 from safeswarm.train.config import SINGLE_AGENT, TrainConfig
 from safeswarm.train.mappo import MAPPO, METRICS
 from safeswarm.train.networks import ACTOR_INPUT
@@ -110,63 +111,133 @@ def prepare_folder(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, 
         # per-world critic had MAPPO's agent critic.
         previous["train"].setdefault("action_frame", "world")
         previous["train"].setdefault("critic", "agent")
+        # Runs from before the curriculum trained on the scenario alone, to the end of their budget.
+        for k, v in {"curriculum": False, "gate": 0.9, "gate_window": 5, "patience": 0, "lr_drops": 2}.items():
+            previous["train"].setdefault(k, v)
         strip = lambda d: {**d, "train": {k: v for k, v in d["train"].items() if k != "updates"}}
         if strip(previous) != strip(json.loads(json.dumps(described))):
             raise SafeSwarmError(f"{out}: holds a run with another configuration; use a new --out")
     write_text_atomic(config_path, json.dumps(described, indent=2) + "\n")
 
 
+def _stage_runner(stage: curriculum.Stage, index: int, cfg: TrainConfig, safety: SafetyConfig | None):
+    """The environment, learner and fresh runner state of one stage (its own key stream)."""
+    env = LandingEnv(stage.scenario, cfg.worlds // cfg.devices, safety, final_obs=True)
+    algo = MAPPO(env, cfg, devices=cfg.devices)
+    key = jax.random.key(cfg.seed) if index == 0 else jax.random.fold_in(jax.random.key(cfg.seed), index)
+    return env, algo, algo.init(key)
+
+
+def describe_plan(plan: list[curriculum.Stage], cfg: TrainConfig) -> str:
+    """What a run will do, printed before it starts: its stages, gate, budget and end rule."""
+    names = " -> ".join(st.name for st in plan)
+    gate = (f"; each stage until {cfg.gate:.0%} training success over {cfg.gate_window} updates"
+            if len(plan) > 1 else "")
+    end = (f"; ends earlier once {plan[-1].name}'s success and precision stop improving for {cfg.patience} "
+           f"updates after {cfg.lr_drops} learning-rate drop(s) (x1/3 each)" if cfg.patience else "")
+    return f"stages: {names}{gate}; budget {cfg.updates} updates in all{end}"
+
+
 def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path, progress: bool = True,
-          stop_after: int | None = None, stop_when=None) -> list[dict]:
-    """Run (or resume) `cfg.updates` updates in `out`; returns the metrics of every update done.
+          stop_after: int | None = None, stop_when=None, announce=None) -> list[dict]:
+    """Run (or resume) up to `cfg.updates` updates in `out`, through the curriculum's stages
+    toward `sc` (`cfg.curriculum`; otherwise on `sc` alone); returns the metrics of every update
+    done. The run ends early once the last stage stops improving (`cfg.patience`).
 
     `stop_after`: end this call after that many updates (the run stays resumable), for tests.
     `stop_when(history)`: end this call, checkpointed, as soon as it returns True (benchmarks).
+    `announce(text)`: told the plan before the first update (the CLI prints it).
     """
     check_init_actor(cfg)
     if cfg.devices > len(jax.devices()):
         raise SafeSwarmError(f"devices: {cfg.devices} asked, JAX has {len(jax.devices())} "
                              "(the CLI's --devices sets them up before JAX starts)")
-    env = LandingEnv(sc, cfg.worlds // cfg.devices, safety, final_obs=True)
-    algo = MAPPO(env, cfg, devices=cfg.devices)
-    rs = algo.init(jax.random.key(cfg.seed))
-    if cfg.init_actor:
+    plan = curriculum.stages(sc) if cfg.curriculum else [curriculum.Stage(sc.name, sc)]
+    meta: dict = {}
+    if (out / "checkpoint.json").exists():
+        meta = checkpoint.read_meta(out, "checkpoint")
+    index = min(int(meta.get("stage", 0)), len(plan) - 1)
+    env, algo, rs = _stage_runner(plan[index], index, cfg, safety)
+    if cfg.init_actor and not meta:
         rs = rs.replace(learner=start_actor_from(Path(cfg.init_actor), rs.learner, env, cfg))
     prepare_folder(sc, cfg, safety, out)
     log_path = out / "metrics.jsonl"
     history: list[dict] = []
-    if (out / "checkpoint.json").exists():
+    if meta:
         rs, _ = checkpoint.load(out, "checkpoint", rs)
         done = int(rs.update)
         if log_path.exists():  # lines written after the checkpoint are redone
             history = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()][:done]
         write_text_atomic(log_path, "".join(json.dumps(h) + "\n" for h in history))
+    lr_scale = float(meta.get("lr_scale", 1.0))
+    finished = meta.get("finished")
+    if announce is not None:
+        announce(describe_plan(plan, cfg) + (f" (finished: {finished})" if finished else ""))
     start = int(rs.update)
     end = cfg.updates if stop_after is None else min(cfg.updates, start + stop_after)
-    steps_per_update = cfg.worlds * cfg.rollout * env.n_agents
+    if finished:
+        end = start
+
+    def of_stage(key: str) -> list[float]:
+        return [h[key] for h in history if h.get("stage", 0) == index]
+
+    plateau = curriculum.Plateau(cfg.patience, cfg.gate_window)
+    for h in history:  # the final stage's plateau tracker, rebuilt at the current learning rate
+        if h.get("stage", 0) == index == len(plan) - 1 and h.get("lr_scale", 1.0) == lr_scale:
+            seen = [g for g in history[: history.index(h) + 1] if g.get("stage", 0) == index
+                    and g.get("lr_scale", 1.0) == lr_scale]
+            plateau.update([g["success_rate"] for g in seen], [g["precision_cm"] for g in seen])
+
     bar = tqdm(total=cfg.updates, initial=start, unit="upd", disable=not progress, desc=f"train {sc.name}")
-    t0 = time.perf_counter()
+    t0 = time.perf_counter() - (history[-1]["wall_s"] if history else 0.0)
+    steps = history[-1]["agent_steps"] if history else 0
     # Events past the checkpoint were written by the interrupted process and are redone: purge them.
-    board = SummaryWriter(str(out / "tb"), purge_step=start * steps_per_update + 1)
+    board = SummaryWriter(str(out / "tb"), purge_step=steps + 1)
     with open(log_path, "a") as log, contextlib.closing(board):
         for u in range(start, end):
-            rs, metrics = algo.iterate(rs)
+            rs, metrics = algo.iterate(rs, lr_scale)
             m = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            m.update(update=u + 1, agent_steps=(u + 1) * steps_per_update, wall_s=time.perf_counter() - t0)
+            steps += cfg.worlds * cfg.rollout * env.n_agents
+            m.update(update=u + 1, agent_steps=steps, wall_s=time.perf_counter() - t0, stage=index,
+                     stage_name=plan[index].name, lr_scale=lr_scale)
             history.append(m)
             log.write(json.dumps(m) + "\n")
             log.flush()
             for k in METRICS:
-                board.add_scalar(f"train/{k}", m[k], m["agent_steps"])
-            bar.set_postfix(success=f"{m['success_rate']:.0%}", collide=f"{m['collision_rate']:.0%}",
-                            reward=f"{m['reward']:.3f}")
+                board.add_scalar(f"train/{k}", m[k], steps)
+            board.add_scalar("train/stage", index, steps)
+            board.add_scalar("train/lr", cfg.lr * lr_scale, steps)
+            bar.set_postfix(stage=f"{index + 1}/{len(plan)} {plan[index].name}", success=f"{m['success_rate']:.0%}",
+                            collide=f"{m['collision_rate']:.0%}", reward=f"{m['reward']:.3f}")
             bar.update(1)
             stop = stop_when is not None and stop_when(history)
-            if (u + 1) % cfg.checkpoint_every == 0 or u + 1 == end or stop:
+            advance = index < len(plan) - 1 and curriculum.gate_met(of_stage("success_rate"), cfg.gate,
+                                                                     cfg.gate_window)
+            if index == len(plan) - 1 and cfg.patience and plateau.update(of_stage("success_rate"),
+                                                                          of_stage("precision_cm")):
+                if round(-math.log(lr_scale, 3)) < cfg.lr_drops:
+                    lr_scale /= 3
+                    plateau.reset()
+                else:
+                    finished = "plateau"
+            if advance:
+                # The next stage: its own worlds, a fresh critic; the actor flies on.
+                index += 1
+                prev = rs.learner
+                env, algo, rs = _stage_runner(plan[index], index, cfg, safety)
+                carried = ignoring_unseen_inputs({"actor": prev.params.actor, "obs_stats": prev.obs_stats})
+                rs = rs.replace(update=jnp.array(u + 1), learner=rs.learner.replace(
+                    params=rs.learner.params.replace(actor=carried["actor"]), obs_stats=carried["obs_stats"]))
+                tqdm.write(f"update {u + 1}: stage {index + 1}/{len(plan)}, {plan[index].name}") if progress else None
+            if (u + 1) % cfg.checkpoint_every == 0 or u + 1 == end or stop or advance or finished:
                 board.flush()  # every event up to a checkpoint is on disk before it
-                checkpoint.save(out, "checkpoint", rs, {"update": u + 1, "scenario": sc.name})
-                save_policy(out, algo, rs.learner, sc, cfg)
-            if stop:
+                ck = {"update": u + 1, "scenario": sc.name, "stage": index, "stage_name": plan[index].name,
+                      "lr_scale": lr_scale}
+                if finished:
+                    ck["finished"] = finished
+                checkpoint.save(out, "checkpoint", rs, ck)
+                save_policy(out, algo, rs.learner, plan[index].scenario, cfg)
+            if stop or finished:
                 break
     bar.close()
     return history

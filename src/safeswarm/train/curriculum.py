@@ -1,0 +1,126 @@
+"""An automatic curriculum: success-gated stages from an easy flight to the scenario asked for.
+
+The stages are derived from the scenario by one rule, whatever the scenario is:
+
+  solo     one drone, its start near its pad (at most SOLO_START m away, SOLO_HEIGHT m up), nothing
+           else in the arena, the pad still — where the paper's dense terms pull toward the pad
+           and a landing is found by exploring;
+  swarm    every drone, every obstacle, the scenario's own starts; pads still, no pedestrians;
+  pads     the scenario's pad motion too (only if its pads move and it has pedestrians to add after);
+  NAME     the scenario itself — always the last stage, never exceeded.
+
+A stage equal to the one before it is dropped (`single` has one stage), and so is an easy stage
+whose layout cannot be placed. The run moves on when the training success rate, averaged over
+`window` updates of the current stage, reaches `gate`. The actor and its observation normaliser
+carry over from stage to stage; the critic and the optimiser start afresh (the global state, and
+with it the critic's input, changes size with the drone count).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from safeswarm.errors import SafeSwarmError
+from safeswarm.scenario.spec import Scenario
+
+SOLO_START = (1.0, 2.0)
+"""m: the solo stage's start distance range (capped by the scenario's own)."""
+SOLO_HEIGHT = (0.8, 1.2)
+"""m: the solo stage's start height range (capped by the scenario's own)."""
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    scenario: Scenario
+
+
+def _capped(own: tuple[float, float], easy: tuple[float, float]) -> tuple[float, float]:
+    return (min(own[0], easy[0]), min(own[1], easy[1]))
+
+
+def _still(sc: Scenario) -> Scenario:
+    return replace(sc, pads=replace(sc.pads, motion=("static",), speed=(0.0, 0.0)))
+
+
+def _no_people(sc: Scenario) -> Scenario:
+    return replace(sc, pedestrians=replace(sc.pedestrians, count=0))
+
+
+def solo(sc: Scenario) -> Scenario:
+    d, p, o = sc.drones, sc.pads, sc.obstacles
+    drones = replace(d, count=1, models=d.models[:1], starts=d.starts[:1],
+                     start_distance=_capped(d.start_distance, SOLO_START),
+                     start_height=_capped(d.start_height, SOLO_HEIGHT))
+    pads = replace(p, count=None if p.count is None else 1, positions=p.positions[:1])
+    obstacles = replace(o, cylinders=0, boxes=0, fixed_cylinders=(), fixed_boxes=())
+    return _no_people(_still(replace(sc, drones=drones, pads=pads, obstacles=obstacles)))
+
+
+def stages(sc: Scenario, feasible=None) -> list[Stage]:
+    """The stages toward `sc`, easiest first; the last is `sc` itself. `feasible(scenario)` says
+    whether an easy stage's layouts can be placed (default: `world.layout.check_feasible`)."""
+    if feasible is None:
+        from safeswarm.world.layout import check_feasible
+
+        def feasible(s: Scenario) -> bool:
+            try:
+                check_feasible(s)
+            except SafeSwarmError:
+                return False
+            return True
+
+    candidates = [("solo", solo(sc)), ("swarm", _no_people(_still(sc))), ("pads", _no_people(sc))]
+    out: list[Stage] = []
+    for name, s in candidates:
+        s = replace(s, name=f"{sc.name}/{name}").validate()
+        if _same(s, sc) or (out and _same(s, out[-1].scenario)) or not feasible(s):
+            continue
+        out.append(Stage(name, s))
+    return out + [Stage(sc.name, sc)]
+
+
+def _same(a: Scenario, b: Scenario) -> bool:
+    return replace(a, name="") == replace(b, name="")
+
+
+def smoothed(values: list[float], window: int) -> float:
+    """Mean of the last `window` values (of fewer, if there are fewer)."""
+    tail = values[-window:]
+    return sum(tail) / max(len(tail), 1)
+
+
+def gate_met(stage_success: list[float], gate: float, window: int) -> bool:
+    """The stage's training success, over its last `window` updates, has reached `gate`."""
+    return len(stage_success) >= window and smoothed(stage_success, window) >= gate
+
+
+@dataclass
+class Plateau:
+    """Whether the final stage still improves: a new best smoothed success (by `min_gain`) or a
+    new best smoothed touchdown error (by a `min_gain` fraction) within `patience` updates.
+    Plain numbers, so it rebuilds from `metrics.jsonl` on resume."""
+
+    patience: int
+    window: int
+    min_gain: float = 0.01
+    best_success: float = -1.0
+    best_error: float = float("inf")
+    since: int = 0
+
+    def update(self, success: list[float], error: list[float]) -> bool:
+        """Feed the stage's histories so far; True once `patience` updates brought nothing new."""
+        s = smoothed(success, self.window)
+        landed = [e for e in error[-self.window:] if e == e]  # NaN: nothing landed that update
+        e = sum(landed) / len(landed) if landed else float("inf")
+        improved = False
+        if s >= self.best_success + self.min_gain or (s >= 1.0 and self.best_success < 1.0):
+            self.best_success, improved = s, True
+        if e < self.best_error * (1 - self.min_gain):
+            self.best_error, improved = e, True
+        self.since = 0 if improved else self.since + 1
+        return self.since >= self.patience
+
+    def reset(self) -> None:
+        self.best_success, self.best_error, self.since = -1.0, float("inf"), 0
+
