@@ -72,10 +72,16 @@ def test_gate_and_plateau_rules():
     assert curriculum.gate_met([0.0, 0.95, 0.9, 0.9, 0.95, 0.95], 0.9, 5)
     assert not curriculum.gate_met([0.5, 0.95, 0.9, 0.9, 0.95, 0.7], 0.9, 5)
     p = curriculum.Plateau(patience=3, window=1)
-    assert [p.update([s], [e]) for s, e in [(0.5, 3.0), (0.6, 2.0), (0.6, 2.0), (0.6, 2.0)]] == [False] * 4
-    assert p.update([0.6], [2.0]) is True  # three updates without anything new
+    seq = [(0.5, 3.0, 9.0), (0.6, 2.0, 9.0), (0.6, 2.0, 8.0), (0.6, 2.0, 8.0), (0.6, 2.0, 8.0)]
+    assert [p.update([s], [e], [t]) for s, e, t in seq] == [False] * 5
+    assert p.update([0.6], [2.0], [8.0]) is True  # three updates without anything new
     p.reset()
-    assert p.update([0.6], [float("nan")]) is False  # nothing landed: no error to compare
+    nan = float("nan")
+    assert p.update([0.6], [nan], [nan]) is False  # nothing landed: no error or time to compare
+    # Replayed from metrics lines, a tracker ends as the live one did.
+    lines = [dict(success_rate=s, precision_cm=e, time_s=t) for s, e, t in seq + [(0.6, 2.0, 8.0)]]
+    q = curriculum.Plateau(patience=3, window=1)
+    assert curriculum.replay(q, lines) is True and q.since == 3
 
 
 def test_the_stage_advances_at_its_gate_shows_everywhere_and_resumes(tmp_path, monkeypatch):
@@ -83,6 +89,7 @@ def test_the_stage_advances_at_its_gate_shows_everywhere_and_resumes(tmp_path, m
     actor carried over; the run never goes past the scenario; stage and learning rate are in
     metrics.jsonl, TensorBoard and the checkpoint, and a resume continues in the stage it was in."""
     monkeypatch.setattr(curriculum, "gate_met", lambda success, gate, window: len(success) >= 2)
+    monkeypatch.setattr(curriculum, "STAGE_SETTLE", 0)  # done as soon as the gate is met
     sc = load("obstacles")
     cfg = replace(TINY, updates=6, checkpoint_every=3, patience=0)
     straight = train(sc, cfg, None, tmp_path / "a", progress=False)

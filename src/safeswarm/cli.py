@@ -292,6 +292,46 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_learn(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from safeswarm.bench.train_bench import time_to_target
+    from safeswarm.scenario import load
+    from safeswarm.train.config import TrainConfig
+    from safeswarm.world.layout import check_feasible
+
+    if not 0 < args.target <= 1:
+        raise SafeSwarmError(f"--target: must be in (0, 1] (got {args.target})")
+    scenarios = [load(name) for name in args.scenario]
+    for sc in scenarios:
+        check_feasible(sc)
+    if args.json:
+        _check_writable(args.json)
+    cfg = TrainConfig(devices=args.devices, updates=args.max_updates).validate()
+    print(f"wall time from nothing to {args.target:.0%} training success on the scenario itself (mean of 5 "
+          f"updates), the default curriculum, {cfg.devices} device(s), at most {cfg.updates} updates", flush=True)
+    rows = []
+    for sc in scenarios:
+        for seed in args.seeds:
+            r = time_to_target(sc, replace(cfg, seed=seed), _safety(args.safety), args.target, progress=not args.quiet)
+            rows.append(r)
+            verdict = "reached" if r["reached"] else "NOT reached"
+            print(f"  {sc.name} seed {seed}: {verdict} after {r['updates']} updates, {r['wall_s']:.0f} s, "
+                  f"{r['agent_steps']:,} agent-steps (stages {' -> '.join(r['stages'])})", flush=True)
+    if args.json:
+        _write_json(args.json, {"target": args.target, "safety": args.safety, "runs": rows})
+    return 0
+
+
+def _check_writable(path: str) -> None:
+    """Refuse an output file that cannot be written before any work is done."""
+    target = Path(path)
+    if target.is_dir():
+        raise SafeSwarmError(f"--json {path}: is a folder")
+    if not target.parent.is_dir():
+        raise SafeSwarmError(f"--json {path}: folder {target.parent} does not exist")
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
@@ -573,6 +613,21 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--json", help="also write the rows to this JSON file")
     bp.set_defaults(func=cmd_bench_pybullet)
 
+    bl = bsub.add_parser("learn", help="wall time from a fresh start to a training success rate, per scenario and seed",
+                         description="Trains each scenario from nothing with train's defaults (the curriculum "
+                                     "included) until the training success rate on the scenario itself, averaged "
+                                     "over 5 updates, reaches --target; prints the wall time, updates and "
+                                     "agent-steps of each run.")
+    bl.add_argument("--scenario", nargs="+", default=["static"], help="built-in names or YAML files (default: static)")
+    bl.add_argument("--seeds", type=int, nargs="+", default=[0], help="(default: 0)")
+    bl.add_argument("--target", type=float, default=0.95, help="training success rate (default: 0.95)")
+    bl.add_argument("--max-updates", type=_positive_int, default=2000, help="give up after this many (default: 2000)")
+    bl.add_argument("--devices", type=_positive_int, help="XLA host devices (default: every core, as train)")
+    bl.add_argument("--safety", **SAFETY_ARG)
+    bl.add_argument("--quiet", action="store_true", help="no progress bars")
+    bl.add_argument("--json", help="also write the rows to this JSON file")
+    bl.set_defaults(func=cmd_bench_learn)
+
     bt = bsub.add_parser("train", help="end-to-end training throughput, and time to a target success rate",
                          description="Agent-steps per second of MAPPO (rollout through the safety filter + "
                                      "update) on each device count, same run; with --target, the wall time "
@@ -634,10 +689,10 @@ def main(argv: list[str] | None = None) -> int:
     from safeswarm.runtime import configure_jax
 
     devices = getattr(args, "devices", None)
-    if args.func is cmd_train and devices is None:
+    if args.func in (cmd_train, cmd_bench_learn) and devices is None:
         from safeswarm.runtime import usable_cores
 
-        devices = args.devices = _devices_for(usable_cores(), args.worlds or 1024)
+        devices = args.devices = _devices_for(usable_cores(), getattr(args, "worlds", None) or 1024)
     configure_jax(host_devices=max(devices) if isinstance(devices, list) else devices)
     try:
         return args.func(args)

@@ -81,12 +81,20 @@ def smoothed_success(history: list[dict], window: int) -> float:
 
 def time_to_target(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, target: float,
                    window: int = 5, progress: bool = True) -> dict:
-    """A fresh run until the training success rate, averaged over `window` updates, reaches
-    `target` (or cfg.updates run out)."""
+    """A fresh run until the training success rate on `sc` itself (the curriculum's last stage),
+    averaged over `window` updates, reaches `target` (or cfg.updates run out). The wall time
+    counts from the run's first update, compilation of later stages included."""
+
+    def on_target(h: list[dict]) -> bool:
+        final = [m for m in h if m.get("stage_name", sc.name) == sc.name]
+        return len(final) >= window and smoothed_success(final, window) >= target
+
     with tempfile.TemporaryDirectory() as tmp:
-        history = train(sc, cfg, safety, Path(tmp) / "run", progress=progress,
-                        stop_when=lambda h: len(h) >= window and smoothed_success(h, window) >= target)
-    reached = len(history) >= window and smoothed_success(history, window) >= target
+        history = train(sc, cfg, safety, Path(tmp) / "run", progress=progress, stop_when=on_target)
+    reached = on_target(history)
     last = history[-1]
-    return {"target": target, "reached": reached, "updates": last["update"], "wall_s": last["wall_s"],
-            "agent_steps": last["agent_steps"], "success_rate": smoothed_success(history, window)}
+    return {"scenario": sc.name, "seed": cfg.seed, "target": target, "reached": reached, "updates": last["update"],
+            "wall_s": last["wall_s"], "agent_steps": last["agent_steps"],
+            "success_rate": smoothed_success(history, window),
+            "stages": sorted({m.get("stage_name", sc.name) for m in history}, key=[m.get("stage_name", sc.name)
+                                                                                 for m in history].index)}

@@ -11,13 +11,17 @@ The stages are derived from the scenario by one rule, whatever the scenario is:
 
 A stage equal to the one before it is dropped (`single` has one stage), and so is an easy stage
 whose layout cannot be placed. The run moves on when the training success rate, averaged over
-`window` updates of the current stage, reaches `gate`. The actor and its observation normaliser
+`window` updates of the current stage, has reached `gate` and the stage has stopped improving
+(`Plateau`: success, touchdown error and landing time), or `STAGE_SETTLE` updates after the gate
+was first met: an actor moved on as soon as it first lands is still slow and wobbly, and in the
+harder stage it slid back into hovering. The actor and its observation normaliser
 carry over from stage to stage; the critic and the optimiser start afresh (the global state, and
 with it the critic's input, changes size with the drone count).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 from safeswarm.errors import SafeSwarmError
@@ -27,6 +31,10 @@ SOLO_START = (1.0, 2.0)
 """m: the solo stage's start distance range (capped by the scenario's own)."""
 SOLO_HEIGHT = (0.8, 1.2)
 """m: the solo stage's start height range (capped by the scenario's own)."""
+STAGE_PATIENCE = 20
+"""Updates without improvement after which a stage past its gate is done."""
+STAGE_SETTLE = 100
+"""Updates after a stage first meets its gate at which it is done, improving or not."""
 
 
 @dataclass(frozen=True)
@@ -95,32 +103,48 @@ def gate_met(stage_success: list[float], gate: float, window: int) -> bool:
     return len(stage_success) >= window and smoothed(stage_success, window) >= gate
 
 
+def _landed_mean(values: list[float], window: int) -> float:
+    landed = [v for v in values[-window:] if v == v]  # NaN: nothing landed that update
+    return sum(landed) / len(landed) if landed else float("inf")
+
+
 @dataclass
 class Plateau:
-    """Whether the final stage still improves: a new best smoothed success (by `min_gain`) or a
-    new best smoothed touchdown error (by a `min_gain` fraction) within `patience` updates.
-    Plain numbers, so it rebuilds from `metrics.jsonl` on resume."""
+    """Whether a stage still improves: a new best smoothed training success (by `min_gain`), or a
+    new best smoothed touchdown error or landing time (by a `min_gain` fraction), within
+    `patience` updates. Plain numbers, so it rebuilds from `metrics.jsonl` on resume."""
 
     patience: int
     window: int
     min_gain: float = 0.01
     best_success: float = -1.0
     best_error: float = float("inf")
+    best_time: float = float("inf")
     since: int = 0
 
-    def update(self, success: list[float], error: list[float]) -> bool:
+    def update(self, success: list[float], error: list[float], time: list[float]) -> bool:
         """Feed the stage's histories so far; True once `patience` updates brought nothing new."""
-        s = smoothed(success, self.window)
-        landed = [e for e in error[-self.window:] if e == e]  # NaN: nothing landed that update
-        e = sum(landed) / len(landed) if landed else float("inf")
+        s, e, t = smoothed(success, self.window), _landed_mean(error, self.window), _landed_mean(time, self.window)
         improved = False
-        if s >= self.best_success + self.min_gain or (s >= 1.0 and self.best_success < 1.0):
+        if s >= self.best_success + self.min_gain or (s >= 1.0 > self.best_success):
             self.best_success, improved = s, True
         if e < self.best_error * (1 - self.min_gain):
             self.best_error, improved = e, True
+        if t < self.best_time * (1 - self.min_gain):
+            self.best_time, improved = t, True
         self.since = 0 if improved else self.since + 1
         return self.since >= self.patience
 
     def reset(self) -> None:
-        self.best_success, self.best_error, self.since = -1.0, float("inf"), 0
+        self.best_success, self.best_error, self.best_time, self.since = -1.0, float("inf"), float("inf"), 0
 
+
+def replay(plateau: Plateau, history: list[dict]) -> bool:
+    """`plateau` fed every prefix of `history` (a stage's metrics lines) in turn: its state
+    after them, as the run that logged them had it. Returns its last answer."""
+    answer = False
+    for i in range(1, len(history) + 1):
+        seen = history[:i]
+        answer = plateau.update([h["success_rate"] for h in seen], [h.get("precision_cm", math.nan) for h in seen],
+                                [h.get("time_s", math.nan) for h in seen])
+    return answer

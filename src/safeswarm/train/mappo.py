@@ -27,7 +27,8 @@ from safeswarm.train.normalize import RunningStats
 
 N_GAINS = 3  # class-K gains per constraint kind, when the actor emits them
 METRICS = ("reward", "value_loss", "policy_loss", "entropy", "episodes", "success_rate", "collision_rate",
-           "intervention_rate", "drone_landing_rate", "precision_cm")
+           "intervention_rate", "drone_landing_rate", "precision_cm",
+           "time_s")
 
 
 @struct.dataclass
@@ -207,6 +208,7 @@ class MAPPO:
                        terminal=info.agent_done, done=done, truncated=info.truncated, final_value=v_final,
                        success=info.final.success, collided=jnp.any(info.final.collisions, -1),
                        touched=info.final.landed, error=jnp.where(info.final.landed, info.final.error, 0.0),
+                       time=jnp.where(info.final.landed, info.final.time, 0.0),
                        intervened=info.filtered.changed & obs.active, landed=info.agent_landed)
             return (s, nxt), out
 
@@ -289,6 +291,8 @@ class MAPPO:
         ep_success = jnp.all(traj["success"], -1)
         ep_collided = jnp.any(traj["collided"], -1)
         flown = jnp.maximum(t(mask.sum()), 1)
+        touched = t(jnp.sum(traj["touched"] * ended[..., None]))
+        touched = jnp.where(touched > 0, touched, jnp.nan)  # no landing: the means below are NaN
         metrics = {
             "reward": t(jnp.sum(traj["reward"] * mask)) / flown,
             "value_loss": vf, "policy_loss": pg, "entropy": ent,
@@ -299,9 +303,8 @@ class MAPPO:
             # Of the drones whose flight ended in this rollout, the share that landed.
             "drone_landing_rate": t(jnp.sum(traj["landed"])) / jnp.maximum(t(jnp.sum(traj["terminal"])), 1),
             # Mean touchdown error of the drones that landed in the episodes ended here; NaN if none.
-            "precision_cm": 100 * t(jnp.sum(traj["error"] * ended[..., None]))
-            / jnp.where(t(jnp.sum(traj["touched"] * ended[..., None])) > 0,
-                        t(jnp.sum(traj["touched"] * ended[..., None])), jnp.nan),
+            "precision_cm": 100 * t(jnp.sum(traj["error"] * ended[..., None])) / touched,
+            "time_s": t(jnp.sum(traj["time"] * ended[..., None])) / touched,
         }
         metrics = {k: metrics[k].astype(jnp.float32) for k in METRICS}
         return Learner(params=params, opt_state=opt_state, obs_stats=obs_stats, critic_stats=critic_stats,

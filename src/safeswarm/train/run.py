@@ -41,9 +41,9 @@ def _describe(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None) -> di
     return {"train": cfg.to_dict(), "scenario": to_dict(sc), "safety": None if safety is None else asdict(safety)}
 
 
-def save_policy(out: Path, algo: MAPPO, learner, sc: Scenario, cfg: TrainConfig) -> None:
+def save_policy(out: Path, algo: MAPPO, learner, sc: Scenario, cfg: TrainConfig, extra: dict | None = None) -> None:
     tree = {"actor": learner.params.actor, "obs_stats": learner.obs_stats}
-    meta = {"kind": "policy", "scenario": sc.name, "obs_size": algo.env.obs_size,
+    meta = {**(extra or {}), "kind": "policy", "scenario": sc.name, "obs_size": algo.env.obs_size,
             "k_obstacles": sc.sensing.k_obstacles, "k_drones": sc.sensing.k_drones,
             "max_speed": sc.max_speed, "hidden": list(cfg.hidden), "barriernet": cfg.barriernet,
             "algo": cfg.algo, "actor_input": ACTOR_INPUT, "action_frame": cfg.action_frame}
@@ -178,15 +178,39 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
     if finished:
         end = start
 
-    def of_stage(key: str) -> list[float]:
-        return [h[key] for h in history if h.get("stage", 0) == index]
+    last = len(plan) - 1
 
-    plateau = curriculum.Plateau(cfg.patience, cfg.gate_window)
-    for h in history:  # the final stage's plateau tracker, rebuilt at the current learning rate
-        if h.get("stage", 0) == index == len(plan) - 1 and h.get("lr_scale", 1.0) == lr_scale:
-            seen = [g for g in history[: history.index(h) + 1] if g.get("stage", 0) == index
-                    and g.get("lr_scale", 1.0) == lr_scale]
-            plateau.update([g["success_rate"] for g in seen], [g["precision_cm"] for g in seen])
+    def lines() -> list[dict]:
+        """This stage's metrics lines (on the last stage, those at the current learning rate)."""
+        return [h for h in history if h.get("stage", 0) == index
+                and (index < last or h.get("lr_scale", 1.0) == lr_scale)]
+
+    def of_stage(key: str) -> list[float]:
+        return [h.get(key, math.nan) for h in history if h.get("stage", 0) == index]
+
+    def tracker() -> curriculum.Plateau:
+        """The stage's plateau tracker, as the run had it after its lines so far."""
+        plateau = curriculum.Plateau(cfg.patience if index == last else curriculum.STAGE_PATIENCE, cfg.gate_window)
+        curriculum.replay(plateau, lines())
+        return plateau
+
+    def first_gate() -> int | None:
+        success = of_stage("success_rate")
+        return next((i for i in range(1, len(success) + 1)
+                     if curriculum.gate_met(success[:i], cfg.gate, cfg.gate_window)), None)
+
+    plateau, gate_at = tracker(), first_gate()
+
+    # On the last stage the policy kept is the best so far by training success, then touchdown
+    # error (smoothed over the gate's window): a late slump does not replace it.
+    kept = checkpoint.read_meta(out, "policy") if (out / "policy.json").exists() else {}
+    best = tuple(kept["score"]) if "score" in kept and kept.get("stage") == len(plan) - 1 else None
+
+    def score() -> tuple[float, float]:
+        success, error = of_stage("success_rate"), of_stage("precision_cm")
+        landed = [e for e in error[-cfg.gate_window:] if e == e]
+        return (round(curriculum.smoothed(success, cfg.gate_window), 2),
+                -(sum(landed) / len(landed)) if landed else -math.inf)
 
     bar = tqdm(total=cfg.updates, initial=start, unit="upd", disable=not progress, desc=f"train {sc.name}")
     t0 = time.perf_counter() - (history[-1]["wall_s"] if history else 0.0)
@@ -211,10 +235,20 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
                             collide=f"{m['collision_rate']:.0%}", reward=f"{m['reward']:.3f}")
             bar.update(1)
             stop = stop_when is not None and stop_when(history)
-            advance = index < len(plan) - 1 and curriculum.gate_met(of_stage("success_rate"), cfg.gate,
-                                                                     cfg.gate_window)
-            if index == len(plan) - 1 and cfg.patience and plateau.update(of_stage("success_rate"),
-                                                                          of_stage("precision_cm")):
+            if index == last and (best is None or score() > best):
+                best = score()
+                save_policy(out, algo, rs.learner, plan[index].scenario, cfg,
+                            {"update": u + 1, "stage": index, "score": list(best),
+                             "selected": f"best training success, then touchdown error, over {cfg.gate_window} "
+                                         f"updates of {plan[index].name}"})
+            flat = plateau.update(*([h.get(k, math.nan) for h in lines()]
+                                    for k in ("success_rate", "precision_cm", "time_s")))
+            advance = False
+            if index < last:
+                met = curriculum.gate_met(of_stage("success_rate"), cfg.gate, cfg.gate_window)
+                gate_at = gate_at or (len(of_stage("success_rate")) if met else None)
+                advance = met and (flat or len(of_stage("success_rate")) - gate_at >= curriculum.STAGE_SETTLE)
+            elif cfg.patience and flat:
                 if round(-math.log(lr_scale, 3)) < cfg.lr_drops:
                     lr_scale /= 3
                     plateau.reset()
@@ -228,7 +262,9 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
                 carried = ignoring_unseen_inputs({"actor": prev.params.actor, "obs_stats": prev.obs_stats})
                 rs = rs.replace(update=jnp.array(u + 1), learner=rs.learner.replace(
                     params=rs.learner.params.replace(actor=carried["actor"]), obs_stats=carried["obs_stats"]))
-                tqdm.write(f"update {u + 1}: stage {index + 1}/{len(plan)}, {plan[index].name}") if progress else None
+                plateau, gate_at = tracker(), None
+                if progress:
+                    tqdm.write(f"update {u + 1}: stage {index + 1}/{len(plan)}, {plan[index].name}")
             if (u + 1) % cfg.checkpoint_every == 0 or u + 1 == end or stop or advance or finished:
                 board.flush()  # every event up to a checkpoint is on disk before it
                 ck = {"update": u + 1, "scenario": sc.name, "stage": index, "stage_name": plan[index].name,
@@ -236,7 +272,8 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
                 if finished:
                     ck["finished"] = finished
                 checkpoint.save(out, "checkpoint", rs, ck)
-                save_policy(out, algo, rs.learner, plan[index].scenario, cfg)
+                if index < last or advance:  # an earlier stage's policy: the latest
+                    save_policy(out, algo, rs.learner, plan[index].scenario, cfg, {"update": u + 1, "stage": index})
             if stop or finished:
                 break
     bar.close()
