@@ -69,7 +69,7 @@ class TrainConfig:
     """Updates of the last stage without a new best training success or touchdown error before
     the learning rate drops to a third (`lr_drops` times) and then the run ends; 0: run the
     whole budget."""
-    lr_drops: int = 2
+    lr_drops: int = 3
     init_actor: str = ""
     """A policy folder (a run, or a shipped policy's) whose actor and observation normaliser this
     run starts from — a curriculum: learn `single`, then start `static` from it. The critic

@@ -228,7 +228,8 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
             log.write(json.dumps(m) + "\n")
             log.flush()
             for k in METRICS:
-                board.add_scalar(f"train/{k}", m[k], steps)
+                if m[k] == m[k]:  # NaN (no landing to measure) is left out of the curves
+                    board.add_scalar(f"train/{k}", m[k], steps)
             board.add_scalar("train/stage", index, steps)
             board.add_scalar("train/lr", cfg.lr * lr_scale, steps)
             bar.set_postfix(stage=f"{index + 1}/{len(plan)} {plan[index].name}", success=f"{m['success_rate']:.0%}",
