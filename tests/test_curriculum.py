@@ -139,3 +139,21 @@ def test_from_nothing_a_small_swarm_with_an_obstacle_lands_more_than_at_the_star
     assert history[-1]["stage_name"] == "pair", [(m["update"], m["stage_name"]) for m in history[::10]]
     assert before["landed"].mean() <= 0.1
     assert after["landed"].mean() >= 0.5, (after["landed"].mean(), history[-1])
+
+
+def test_a_users_yaml_trains_with_the_one_command(tmp_path):
+    """examples/six-obstacles.yaml, a file the trainer was never tuned on, through the CLI with
+    no curriculum flag: the plan is printed up front and the run starts on its solo stage."""
+    from pathlib import Path
+
+    from test_train_cli import _cli
+
+    example = Path(__file__).parent.parent / "examples" / "six-obstacles.yaml"
+    out = tmp_path / "run"
+    p = _cli("train", "--scenario", str(example), "--worlds", "16", "--updates", "2", "--quiet", "--out", str(out))
+    stdout, err = p.communicate(timeout=600)
+    assert p.returncode == 0, err.decode()[-2000:]
+    assert "stages: solo -> six-obstacles" in stdout.decode()
+    log = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [m["stage_name"] for m in log] == ["solo", "solo"]
+    assert json.loads((out / "config.json").read_text())["train"]["curriculum"] is True

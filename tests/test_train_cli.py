@@ -110,3 +110,29 @@ def test_bench_train_times_each_critic_and_the_rollout_and_learner_alone(tmp_pat
     assert "actor from pretrained:single" in printed
     assert "agent critic, 1 device(s), 2 epochs" in printed and "world critic, 1 device(s), 2 epochs" in printed
     assert printed.count("rollout alone") == 2 and printed.count("learner alone") == 2
+
+
+def test_bench_learn_reports_each_scenario_and_seed_and_refuses_bad_input(tmp_path):
+    out = tmp_path / "learn.json"
+    p = _cli("bench", "learn", "--scenario", "single", "--seeds", "0", "1", "--max-updates", "2", "--target", "0.99",
+             "--devices", "1", "--quiet", "--json", str(out))
+    stdout, err = p.communicate(timeout=600)
+    assert p.returncode == 0, err.decode()[-2000:]
+    runs = json.loads(out.read_text())["runs"]
+    assert [(r["scenario"], r["seed"], r["reached"], r["updates"]) for r in runs] == [("single", 0, False, 2),
+                                                                                   ("single", 1, False, 2)]
+    assert stdout.decode().count("NOT reached after 2 updates") == 2
+    for bad, word in [(["--target", "1.5"], "--target"), (["--json", str(tmp_path)], "is a folder")]:
+        p = _cli("bench", "learn", "--scenario", "single", "--devices", "1", *bad)
+        _, err = p.communicate(timeout=300)
+        lines = [l for l in err.decode().splitlines() if l.strip()]
+        assert p.returncode == 2 and len(lines) == 1 and word in lines[0], lines
+
+
+def test_a_wrong_curriculum_field_is_one_line_and_nothing_is_written(tmp_path):
+    for bad, word in [(["--patience", "-1"], "patience")]:
+        p = _cli("train", "--scenario", "single", *bad, "--out", str(tmp_path / "r"))
+        _, err = p.communicate(timeout=300)
+        lines = [l for l in err.decode().splitlines() if l.strip()]
+        assert p.returncode == 2 and len(lines) == 1 and word in lines[0], lines
+        assert not (tmp_path / "r").exists()

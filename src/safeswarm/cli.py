@@ -549,7 +549,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "(still pads, no people), the scenario (default: on, off with --init-actor)")
     tr.add_argument("--patience", type=int,
                     help="updates of the last stage without a better training success or touchdown error before "
-                         "the learning rate drops to a third (twice), then the run ends; 0: the whole budget "
+                         "the learning rate drops to a third (three times), then the run ends; 0: the whole budget "
                          "(default: 40)")
     tr.add_argument("--lr", type=float, help="learning rate (default: 1e-3)")
     tr.add_argument("--action-frame", choices=["pad", "world"],

@@ -131,10 +131,11 @@ def _stage_runner(stage: curriculum.Stage, index: int, cfg: TrainConfig, safety:
 def describe_plan(plan: list[curriculum.Stage], cfg: TrainConfig) -> str:
     """What a run will do, printed before it starts: its stages, gate, budget and end rule."""
     names = " -> ".join(st.name for st in plan)
-    gate = (f"; each stage until {cfg.gate:.0%} training success over {cfg.gate_window} updates"
-            if len(plan) > 1 else "")
-    end = (f"; ends earlier once {plan[-1].name}'s success and precision stop improving for {cfg.patience} "
-           f"updates after {cfg.lr_drops} learning-rate drop(s) (x1/3 each)" if cfg.patience else "")
+    gate = (f"; a stage is done at {cfg.gate:.0%} training success over {cfg.gate_window} updates once it "
+            f"stops improving for {curriculum.STAGE_PATIENCE} updates (at most {curriculum.STAGE_SETTLE} past "
+            "the gate)" if len(plan) > 1 else "")
+    end = (f"; ends earlier once {plan[-1].name}'s success, precision and landing time stop improving for "
+           f"{cfg.patience} updates after {cfg.lr_drops} learning-rate drop(s) (x1/3 each)" if cfg.patience else "")
     return f"stages: {names}{gate}; budget {cfg.updates} updates in all{end}"
 
 
