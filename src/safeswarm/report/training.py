@@ -17,7 +17,8 @@ from safeswarm.errors import SafeSwarmError
 PANELS = (("reward", "agent reward per step"), ("value_loss", "value loss"),
           ("success_rate", "episode success"), ("collision_rate", "episode collision rate"),
           ("drone_landing_rate", "drones landed, of those whose flight ended"),
-          ("intervention_rate", "safety-filter interventions per flown step"))
+          ("intervention_rate", "safety-filter interventions per flown step"),
+          ("precision_cm", "touchdown error (cm) of the drones that landed"))
 
 
 def read_metrics(run: Path) -> list[dict]:
@@ -45,6 +46,12 @@ def smooth(y: np.ndarray, window: int) -> np.ndarray:
     return np.concatenate([head, np.convolve(y, kernel, mode="valid")])
 
 
+def stage_starts(rows: list[dict]) -> list[tuple[float, str]]:
+    """(agent-steps, stage name) where each curriculum stage after the first began."""
+    return [(prev["agent_steps"], r["stage_name"]) for prev, r in zip(rows, rows[1:])
+            if r.get("stage", 0) != prev.get("stage", 0)]
+
+
 def training_figure(run: Path, out: Path | None = None) -> Path:
     import matplotlib
 
@@ -55,7 +62,7 @@ def training_figure(run: Path, out: Path | None = None) -> Path:
     # A panel draws the lines that have its metric: older runs lack the later metrics, and the
     # single-agent baselines score success only at their checkpoints (and have no value loss).
     panels = [(k, label) for k, label in PANELS if any(k in r for r in rows)]
-    cols = 3 if len(panels) > 4 else 2
+    cols = 4 if len(panels) > 6 else 3 if len(panels) > 4 else 2
     fig, axes = plt.subplots(2, cols, figsize=(5 * cols, 6.5), constrained_layout=True, squeeze=False)
     for ax in axes.ravel()[len(panels):]:
         ax.set_visible(False)
@@ -71,6 +78,10 @@ def training_figure(run: Path, out: Path | None = None) -> Path:
         ax.grid(alpha=0.3)
         if key.endswith("rate"):
             ax.set_ylim(-0.02, 1.02)
+        for step, name in stage_starts(rows):
+            ax.axvline(step / 1e6, color="C3", lw=0.8, ls="--")
+            ax.annotate(name, (step / 1e6, 1), xycoords=("data", "axes fraction"), fontsize=7, color="C3",
+                        rotation=90, va="top", ha="right")
     if not panels:
         raise SafeSwarmError(f"{run}: metrics.jsonl has none of {', '.join(k for k, _ in PANELS)} yet")
     axes[0, 0].legend(loc="lower right", fontsize=8)

@@ -237,7 +237,7 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
                             collide=f"{m['collision_rate']:.0%}", reward=f"{m['reward']:.3f}")
             bar.update(1)
             stop = stop_when is not None and stop_when(history)
-            if index == last and (best is None or score() > best):
+            if index == last and (best is None or score() >= best):  # a tie: the later, more trained
                 best = score()
                 save_policy(out, algo, rs.learner, plan[index].scenario, cfg,
                             {"update": u + 1, "stage": index, "score": list(best),
