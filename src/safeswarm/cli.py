@@ -9,6 +9,7 @@ from pathlib import Path
 
 from safeswarm.errors import SafeSwarmError
 from safeswarm.files import json_safe, write_text_atomic
+from safeswarm.train.sweep import TRAIN_OPTIONS as SWEEP_OPTIONS  # plain Python: no JAX behind it
 
 
 def _write_json(path: str, data: dict) -> None:
@@ -332,12 +333,13 @@ def _check_writable(path: str) -> None:
         raise SafeSwarmError(f"--json {path}: folder {target.parent} does not exist")
 
 
-def cmd_train(args: argparse.Namespace) -> int:
+def _train_setup(args: argparse.Namespace):
+    """The scenario, safety layer, training config and run folder a `train` command asks for,
+    every part checked; nothing is written."""
     from dataclasses import replace
 
     from safeswarm.scenario import load, with_fields
     from safeswarm.train.config import SINGLE_AGENT, TrainConfig, train_variant
-    from safeswarm.train.run import train
     from safeswarm.world.layout import check_feasible
 
     sc, safety = train_variant(with_fields(load(args.scenario), args.set), args.algo, args.safety)
@@ -356,6 +358,16 @@ def cmd_train(args: argparse.Namespace) -> int:
         overrides.setdefault("curriculum", False)  # the start policy is the curriculum
     cfg = replace(cfg, **overrides).validate()
     out = Path(args.out or f"runs/{sc.name}-{cfg.algo}-{safety}-s{cfg.seed}")
+    if out.exists() and not out.is_dir():
+        raise SafeSwarmError(f"--out {out}: is a file, not a folder")
+    return sc, safety, cfg, out
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from safeswarm.train.config import SINGLE_AGENT
+    from safeswarm.train.run import train
+
+    sc, safety, cfg, out = _train_setup(args)
     if cfg.algo in SINGLE_AGENT:
         from safeswarm.train.baselines import check_single_agent, train_single_agent
 
@@ -381,6 +393,36 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 SINGLE_AGENT_UPDATES = 200
 """--updates for rejax's PPO and TD3 when not given (theirs have no curriculum or early end)."""
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from safeswarm.train import sweep
+
+    root = Path(args.out)
+    if root.exists() and not root.is_dir():
+        raise SafeSwarmError(f"--out {args.out}: is a file, not a folder")
+    runs = sweep.plan(args.scenario, args.algo, args.vary, args.seeds, root)
+    common = [a for flag, value in (("--updates", args.updates), ("--worlds", args.worlds),
+                                    ("--checkpoint-every", args.checkpoint_every)) if value is not None
+              for a in (flag, str(value))]
+    parser = build_parser()
+    for r in runs:  # every run's command checked as `train` checks it, before anything starts
+        _train_setup(parser.parse_args(r.argv(common, args.devices_per_run)))
+    print(f"sweep: {len(runs)} runs under {root} ({len(runs) // len(args.seeds)} grid points x "
+          f"{len(args.seeds)} seeds), {args.devices_per_run} device(s) each, on "
+          f"{args.ray_address or f'a local Ray cluster of {args.workers} CPUs'} (rerun to resume)", flush=True)
+    root.mkdir(parents=True, exist_ok=True)
+    outcomes = sweep.execute(runs, common, args.workers, args.devices_per_run, args.ray_address,
+                             progress=not args.quiet)
+    rows = sweep.summarize(runs, outcomes)
+    sweep.write(root, rows)
+    print(sweep.table(rows))
+    for run, outcome in zip(runs, outcomes):
+        if outcome["returncode"] != 0:
+            last = (outcome["stderr"].strip().splitlines() or ["(no output)"])[-1]
+            print(f"failed: {run.out}: {last}", file=sys.stderr)
+    print(f"wrote {root / 'sweep.json'} and {root / 'sweep.md'}")
+    return 0 if all(o["returncode"] == 0 for o in outcomes) else 1
 
 
 def cmd_deploy(args: argparse.Namespace) -> int:
@@ -570,6 +612,30 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=cmd_train)
 
+    sw = sub.add_parser("sweep", help="a grid of training runs (scenarios x algos x values x seeds) as Ray tasks",
+                        description="Every combination of --scenario, --algo, --vary values and --seeds is an "
+                                    "ordinary `safeswarm train` run folder under --out, run as a Ray task (a local "
+                                    "cluster, or --ray-address); at the end a table of training success and "
+                                    "touchdown error, mean and spread over seeds (sweep.md, sweep.json). The same "
+                                    "command again resumes the unfinished runs.")
+    sw.add_argument("--scenario", nargs="+", default=["static"], help="built-in names or YAML files (default: static)")
+    sw.add_argument("--algo", nargs="+", choices=["mappo", "ippo", "marlander", "ppo", "td3"], default=["mappo"],
+                    help="(default: mappo)")
+    sw.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="(default: 0 1 2)")
+    sw.add_argument("--vary", action="append", default=[], metavar="NAME=V1,V2",
+                    help="one axis of the grid: a train option (" + ", ".join(SWEEP_OPTIONS) + ") or a scenario "
+                         "field by its path (as --set), with its values (repeatable)")
+    sw.add_argument("--updates", type=_positive_int, help="every run's budget (default: train's)")
+    sw.add_argument("--worlds", type=_positive_int, help="every run's worlds (default: train's, 1024)")
+    sw.add_argument("--checkpoint-every", type=_positive_int, help="every run's checkpoint interval (default: train's)")
+    sw.add_argument("--out", required=True, help="folder for the run folders and the summary")
+    sw.add_argument("--workers", type=_positive_int, help="CPUs of the local Ray cluster (default: every core)")
+    sw.add_argument("--devices-per-run", type=_positive_int, default=1,
+                    help="CPUs (XLA host devices) each run takes (default: 1)")
+    sw.add_argument("--ray-address", help="join this Ray cluster instead of starting a local one")
+    sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    sw.set_defaults(func=cmd_sweep)
+
     rp = sub.add_parser("report", help="training curves of a run folder (PNG)",
                         description="Agent reward, value loss, success and collision rate, drone landing "
                                     "rate and filter interventions over training.")
@@ -689,6 +755,12 @@ def main(argv: list[str] | None = None) -> int:
     from safeswarm.runtime import configure_jax
 
     devices = getattr(args, "devices", None)
+    if args.func is cmd_sweep and args.workers is None:
+        from safeswarm.runtime import usable_cores
+
+        args.workers = usable_cores()
+    if args.func is cmd_sweep:
+        devices = None  # each run sets up its own devices, in its own process
     if args.func in (cmd_train, cmd_bench_learn) and devices is None:
         from safeswarm.runtime import usable_cores
 

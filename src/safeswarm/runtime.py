@@ -105,3 +105,23 @@ def release_compiled_programs_if_crowded(fraction: float = 0.5) -> bool:
     jax.clear_caches()
     gc.collect()
     return True
+
+
+def start_ray(workers: int, address: str | None):
+    """Join the Ray cluster at `address`, or start a local one with `workers` CPUs."""
+    import ray
+
+    from safeswarm.errors import SafeSwarmError
+
+    if ray.is_initialized():
+        return ray
+    os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+    try:
+        if address:
+            ray.init(address=address, log_to_driver=False, logging_level="ERROR")
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+    except (ConnectionError, RuntimeError, ValueError) as e:
+        where = address or "a local cluster"
+        raise SafeSwarmError(f"--ray-address {where}: could not connect to Ray ({str(e).splitlines()[0]})") from None
+    return ray

@@ -9,14 +9,13 @@ a built-in, or a run folder every worker can read).
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 from tqdm import tqdm
 
 from safeswarm.env.metrics import EpisodeMetrics
 from safeswarm.errors import SafeSwarmError
 from safeswarm.pybullet.episodes import LOCKSTEP
+from safeswarm.runtime import start_ray
 
 # Episodes go out in the runners' own aligned chunks (`PybulletEpisodes.chunk`), so every
 # episode is flown in the same company and place as in one process, hence bit for bit alike.
@@ -46,24 +45,6 @@ def run_serial(scenario, policy: str, safety, episodes: int, seed: int, gui: boo
             return runner.run(0, episodes, seed, progress=bar.update)
     finally:
         runner.close()
-
-
-def start_ray(workers: int, address: str | None):
-    """Join the cluster at `address`, or start a local one with `workers` CPUs."""
-    import ray
-
-    if ray.is_initialized():
-        return ray
-    os.environ.setdefault("RAY_DEDUP_LOGS", "0")
-    try:
-        if address:
-            ray.init(address=address, log_to_driver=False, logging_level="ERROR")
-        else:
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
-    except (ConnectionError, RuntimeError, ValueError) as e:
-        where = address or "a local cluster"
-        raise SafeSwarmError(f"--ray-address {where}: could not connect to Ray ({str(e).splitlines()[0]})") from None
-    return ray
 
 
 class RayPool:
