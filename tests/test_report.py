@@ -39,10 +39,11 @@ def test_bad_run_folders_are_one_line_errors(tmp_path, capsys):
 
 def test_the_shipped_policys_training_log_draws_all_panels(tmp_path):
     from safeswarm.policies.pretrained import folder
-    from safeswarm.report.training import PANELS
+    from safeswarm.report.training import PANELS, stage_starts
 
-    run = folder("single")
+    run = folder("moving")  # trained with the curriculum: its log has every metric
     rows = read_metrics(run)
     assert all(k in rows[0] for k, _ in PANELS)
-    out = training_figure(run, tmp_path / "single.png")
+    assert [name for _, name in stage_starts(rows)] == ["swarm", "moving"]
+    out = training_figure(run, tmp_path / "moving.png")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

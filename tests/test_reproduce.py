@@ -83,8 +83,9 @@ def test_train_plan_retrains_each_shipped_policy_once_in_dependency_order(tmp_pa
             assert start in outs[: outs.index(step.out)]
     by_out = {s.out: list(s.argv) for s in steps}
     start = lambda argv: Path(argv[argv.index("--init-actor") + 1])
-    # `static` is a first run from `single` fine-tuned with a sharper precision bonus; `moving`
-    # and `crowd` start from that first run (which is trained once), as the shipped ones did.
+    # `static` is a first run from `single` fine-tuned with a sharper precision bonus; `crowd`
+    # starts from that first run (which is trained once), as the shipped one did; `moving` was
+    # trained from nothing by the one default command.
     def lineage(out):  # the run, the run it started from, and so on back to the first
         runs = [out]
         while "--init-actor" in by_out[runs[-1]]:
@@ -95,10 +96,9 @@ def test_train_plan_retrains_each_shipped_policy_once_in_dependency_order(tmp_pa
     assert "reward.precision_scale=0.02" in by_out[folders["static"]]
     base = start(by_out[folders["static"]])
     assert lineage(folders["static"]) == [folders["static"], base, folders["single"]] and scenario(base) == "static"
-    for name in ("moving", "crowd"):
-        chain = lineage(folders[name])
-        assert chain[-2:] == [base, folders["single"]]
-        assert all(scenario(o) == name for o in chain[:-2])
+    chain = lineage(folders["crowd"])
+    assert chain[-2:] == [base, folders["single"]] and all(scenario(o) == "crowd" for o in chain[:-2])
+    assert lineage(folders["moving"]) == [folders["moving"]] and scenario(folders["moving"]) == "moving"
     ppo = by_out[folders["ppo"]]
     assert ppo[ppo.index("--safety") + 1] == "none" and ppo[ppo.index("--algo") + 1] == "ppo"
     uncapped, _ = plan(["single"], tmp_path)
