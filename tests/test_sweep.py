@@ -4,16 +4,13 @@ them killed and resumed."""
 from __future__ import annotations
 
 import json
-import signal
-import time
-from pathlib import Path
 
 import pytest
 
 from safeswarm.errors import SafeSwarmError
 from safeswarm.train import sweep
 
-from test_train_cli import _cli, _metrics
+from test_train_cli import _cli, _metrics, kill_after_checkpoint
 
 
 def test_the_grid_is_every_combination_with_a_folder_each(tmp_path):
@@ -50,15 +47,7 @@ def test_two_runs_on_a_local_ray_cluster_and_a_killed_one_resumes(tmp_path):
     victim = root / "single-mappo-s1"
     # Seed 1's run, killed with SIGKILL after its second checkpoint.
     argv = sweep.plan(["single"], ["mappo"], [], [1], root)[0].argv(TINY, 1)
-    p = _cli(*argv)
-    deadline = time.time() + 600
-    while time.time() < deadline:
-        ck = victim / "checkpoint.json"
-        if ck.exists() and json.loads(ck.read_text())["update"] >= 2:
-            break
-        time.sleep(0.05)
-    p.send_signal(signal.SIGKILL)
-    p.wait()
+    kill_after_checkpoint(_cli(*argv), victim, 2)
     assert json.loads((victim / "checkpoint.json").read_text())["update"] < 4, "killed too late to test a resume"
     # The sweep runs seed 0 afresh and resumes seed 1, on a local Ray cluster of two CPUs.
     p = _cli("sweep", "--scenario", "single", "--seeds", "0", "1", *TINY, "--workers", "2", "--out", str(root),

@@ -28,18 +28,23 @@ def _metrics(folder):
     return [{k: v for k, v in json.loads(l).items() if k != "wall_s"} for l in lines]
 
 
+def kill_after_checkpoint(proc, folder, update: int):
+    """SIGKILL `proc` (a training run into `folder`) once its checkpoint holds `update` updates."""
+    deadline = time.time() + 600
+    while time.time() < deadline:
+        ck = folder / "checkpoint.json"
+        if ck.exists() and json.loads(ck.read_text())["update"] >= update:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    return proc
+
+
 def test_kill_9_then_the_same_command_resumes(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     assert _cli(*ARGS, "--out", str(a)).wait(timeout=600) == 0
-    victim = _cli(*ARGS, "--out", str(b))
-    deadline = time.time() + 600
-    while time.time() < deadline:
-        ck = b / "checkpoint.json"
-        if ck.exists() and json.loads(ck.read_text())["update"] >= 2:
-            break
-        time.sleep(0.05)
-    victim.send_signal(signal.SIGKILL)
-    victim.wait()
+    victim = kill_after_checkpoint(_cli(*ARGS, "--out", str(b)), b, 2)
     assert victim.returncode == -signal.SIGKILL
     assert json.loads((b / "checkpoint.json").read_text())["update"] < 8, "killed too late to test a resume"
     assert _cli(*ARGS, "--out", str(b)).wait(timeout=600) == 0
