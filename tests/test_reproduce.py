@@ -83,8 +83,7 @@ def test_train_plan_retrains_each_shipped_policy_once_in_dependency_order(tmp_pa
             assert start in outs[: outs.index(step.out)]
     by_out = {s.out: list(s.argv) for s in steps}
     start = lambda argv: Path(argv[argv.index("--init-actor") + 1])
-    # `static` and `moving` were trained from nothing by the one default command; `crowd` by a
-    # chain: `single`, then a `static` run from it, then `crowd` from that.
+    # `static`, `moving` and `crowd` were trained from nothing by the one default command.
     def lineage(out):  # the run, the run it started from, and so on back to the first
         runs = [out]
         while "--init-actor" in by_out[runs[-1]]:
@@ -92,11 +91,8 @@ def test_train_plan_retrains_each_shipped_policy_once_in_dependency_order(tmp_pa
         return runs
 
     scenario = lambda out: by_out[out][by_out[out].index("--scenario") + 1]
-    for name in ("static", "moving"):
+    for name in ("static", "moving", "crowd"):
         assert lineage(folders[name]) == [folders[name]] and scenario(folders[name]) == name
-    chain = lineage(folders["crowd"])
-    assert chain[-1] == folders["single"] and scenario(chain[-2]) == "static" and scenario(chain[0]) == "crowd"
-    assert chain[-2] != folders["static"]  # a run of its own, not the shipped static's
     ppo = by_out[folders["ppo"]]
     assert ppo[ppo.index("--safety") + 1] == "none" and ppo[ppo.index("--algo") + 1] == "ppo"
     uncapped, _ = plan(["single"], tmp_path)
