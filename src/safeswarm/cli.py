@@ -225,7 +225,7 @@ def cmd_bench_pybullet(args: argparse.Namespace) -> int:
               f"{r['physics_steps_per_s']:>22,.0f}{speedup}", flush=True)
     for (n, w), ok in same.items():
         print(f"{n} drones, {w} workers: metrics {'identical to' if ok else 'DIFFERENT from'} the serial run's")
-    print("reference (REFERENCE.md): gym-pybullet-drones 2.1, 4 drones, 48 Hz control, 240 Hz physics: "
+    print("reference (measured here in an earlier session): gym-pybullet-drones 2.1, 4 drones, 48 Hz control, 240 Hz physics: "
           "~2,250 drone control-steps/s")
     if args.json:
         _write_json(args.json, json_safe({"rows": rows, "identical": {f"{n}x{w}": ok for (n, w), ok in same.items()}}))

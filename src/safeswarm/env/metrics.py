@@ -1,4 +1,5 @@
-"""Per-episode metrics from a finished world state, by ARCHITECTURE.md's definitions."""
+"""Per-episode metrics from a finished world state: the paper's success, precision, landing time
+and collisions."""
 
 from __future__ import annotations
 

@@ -21,7 +21,7 @@ from pathlib import Path
 from safeswarm.files import json_safe, write_text_atomic
 
 SCENARIOS = ("static", "moving", "crowd")
-# The paper's Table (REFERENCE.md): 30 simulated runs each, 3 obstacles.
+# The SafeSwarm paper's table of simulated results: 30 runs each, 3 obstacles.
 PAPER = {
     ("safeswarm", "static"): (95.0, 2.25, 17.0), ("safeswarm", "moving"): (80.0, 3.04, 21.0),
     ("marlander", "static"): (91.67, 2.26, 12.0), ("marlander", "moving"): (75.0, 3.93, 17.0),

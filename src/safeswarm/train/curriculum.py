@@ -103,7 +103,8 @@ def gate_met(stage_success: list[float], gate: float, window: int) -> bool:
     return len(stage_success) >= window and smoothed(stage_success, window) >= gate
 
 
-def _landed_mean(values: list[float], window: int) -> float:
+def landed_mean(values: list[float], window: int) -> float:
+    """Mean of the last `window` values that are not NaN (inf if none: nothing landed)."""
     landed = [v for v in values[-window:] if v == v]  # NaN: nothing landed that update
     return sum(landed) / len(landed) if landed else float("inf")
 
@@ -124,7 +125,7 @@ class Plateau:
 
     def update(self, success: list[float], error: list[float], time: list[float]) -> bool:
         """Feed the stage's histories so far; True once `patience` updates brought nothing new."""
-        s, e, t = smoothed(success, self.window), _landed_mean(error, self.window), _landed_mean(time, self.window)
+        s, e, t = smoothed(success, self.window), landed_mean(error, self.window), landed_mean(time, self.window)
         improved = False
         if s >= self.best_success + self.min_gain or (s >= 1.0 > self.best_success):
             self.best_success, improved = s, True

@@ -208,10 +208,8 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
     best = tuple(kept["score"]) if "score" in kept and kept.get("stage") == len(plan) - 1 else None
 
     def score() -> tuple[float, float]:
-        success, error = of_stage("success_rate"), of_stage("precision_cm")
-        landed = [e for e in error[-cfg.gate_window:] if e == e]
-        return (round(curriculum.smoothed(success, cfg.gate_window), 2),
-                -(sum(landed) / len(landed)) if landed else -math.inf)
+        return (round(curriculum.smoothed(of_stage("success_rate"), cfg.gate_window), 2),
+                -curriculum.landed_mean(of_stage("precision_cm"), cfg.gate_window))
 
     bar = tqdm(total=cfg.updates, initial=start, unit="upd", disable=not progress, desc=f"train {sc.name}")
     t0 = time.perf_counter() - (history[-1]["wall_s"] if history else 0.0)
