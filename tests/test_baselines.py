@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -130,7 +132,7 @@ def test_a_baseline_run_resumes_where_it_stopped_and_its_policy_flies(tmp_path):
     first = train_single_agent(sc, cfg, SafetyConfig(), tmp_path, progress=False, stop_after=1)
     assert [h["update"] for h in first] == [1] and (tmp_path / "checkpoint.json").is_file()
     both = train_single_agent(sc, cfg, SafetyConfig(), tmp_path, progress=False)  # resumes at update 2
-    assert [h["update"] for h in both] == [1, 2] and both[0] == first[0]
+    assert [h["update"] for h in both] == [1, 2] and json.dumps(both[0]) == json.dumps(first[0])  # NaN: no landing
     assert 0.0 <= both[1]["success_rate"] <= 1.0 and both[1]["agent_steps"] == 2 * 8 * 8
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.policies import resolve
@@ -143,8 +145,8 @@ def test_a_baseline_run_resumes_where_it_stopped_and_its_policy_flies(tmp_path):
 
 def test_a_baseline_run_keeps_its_best_evaluated_policy_across_a_resume(tmp_path, monkeypatch):
     """The run folder's policy is the best-scoring evaluation's, not the latest; the best score
-    lives in the checkpoint, so a resumed run compares against it. The evaluator is replaced by
-    a scripted one (its success by update) to make the ranking known in advance."""
+    lives in the policy's meta, so a resumed run compares against it. The evaluator is replaced
+    by a scripted one (its success by update) to make the ranking known in advance."""
     from safeswarm.train import baselines, checkpoint
 
     chunk = 4 * 8
@@ -156,10 +158,11 @@ def test_a_baseline_run_keeps_its_best_evaluated_policy_across_a_resume(tmp_path
 
     monkeypatch.setattr(baselines, "_evaluator", fake_evaluator)
     sc = load("obstacles")
-    cfg = TrainConfig(algo="ppo", worlds=4, rollout=8, minibatches=2, epochs=1, updates=4, checkpoint_every=1).validate()
+    cfg = TrainConfig(algo="ppo", worlds=4, rollout=8, minibatches=2, epochs=1, updates=4, checkpoint_every=1,
+                      curriculum=False, gate_window=1, patience=0).validate()
     baselines.train_single_agent(sc, cfg, SafetyConfig(), tmp_path, progress=False, stop_after=2)
     kept = checkpoint.read_meta(tmp_path, "policy")
-    assert kept["update"] == 2 and checkpoint.read_meta(tmp_path, "checkpoint")["best"]["update"] == 2
+    assert kept["update"] == 2 and kept["score"][0] == 0.75
     arrays = (tmp_path / kept["arrays"]).read_bytes()
 
     baselines.train_single_agent(sc, cfg, SafetyConfig(), tmp_path, progress=False, stop_after=1)  # update 3: worse
@@ -168,6 +171,32 @@ def test_a_baseline_run_keeps_its_best_evaluated_policy_across_a_resume(tmp_path
 
     baselines.train_single_agent(sc, cfg, SafetyConfig(), tmp_path, progress=False)  # update 4: better
     assert checkpoint.read_meta(tmp_path, "policy")["update"] == 4
+
+
+@pytest.mark.parametrize("kind", ["ppo", "td3"])
+def test_a_baseline_goes_through_the_curriculum_drops_its_rate_ends_and_resumes_exactly(tmp_path, monkeypatch, kind):
+    """rejax's learners take MAPPO's path: the same stages (a stand-in gate, met at once), the
+    learning-rate drop and the end on a plateau, shown in metrics.jsonl and the checkpoint; a run
+    stopped part-way and resumed logs what the uninterrupted one did."""
+    from safeswarm.train import baselines, curriculum
+
+    monkeypatch.setattr(curriculum, "gate_met", lambda success, gate, window: True)
+    monkeypatch.setattr(curriculum, "STAGE_SETTLE", 0)
+    monkeypatch.setattr(baselines, "EVAL_EPISODES", 8)
+    sc = load("obstacles")
+    cfg = TrainConfig(algo=kind, worlds=4, rollout=8, minibatches=2, epochs=1, updates=12, checkpoint_every=1,
+                      patience=1, lr_drops=1).validate()
+    straight = baselines.train_single_agent(sc, cfg, SafetyConfig(), tmp_path / "a", progress=False)
+    names = [m["stage_name"] for m in straight]
+    assert names[0] == "solo" and set(names[1:]) == {"obstacles"}
+    assert {m["lr_scale"] for m in straight} == {1.0, pytest.approx(1 / 3)} and len(straight) < 12
+    meta = json.loads((tmp_path / "a" / "checkpoint.json").read_text())
+    assert meta["finished"] == "plateau" and meta["stage_name"] == "obstacles"
+    assert json.loads((tmp_path / "a" / "policy.json").read_text())["scenario"] == "obstacles"
+    baselines.train_single_agent(sc, cfg, SafetyConfig(), tmp_path / "b", progress=False, stop_after=3)
+    resumed = baselines.train_single_agent(sc, cfg, SafetyConfig(), tmp_path / "b", progress=False)
+    strip = lambda h: json.dumps([{k: v for k, v in m.items() if k != "wall_s"} for m in h])  # NaN == NaN
+    assert strip(resumed) == strip(straight)
 
 
 def test_rejax_ppo_learns_to_land_one_drone_within_minutes(tmp_path):
@@ -182,7 +211,8 @@ def test_rejax_ppo_learns_to_land_one_drone_within_minutes(tmp_path):
     from safeswarm.train.baselines import train_single_agent
 
     sc = load("single")
-    cfg = TrainConfig(algo="ppo", worlds=512, rollout=32, updates=70, checkpoint_every=70, lr=3e-4).validate()
+    cfg = TrainConfig(algo="ppo", worlds=512, rollout=32, updates=70, checkpoint_every=70, lr=3e-4,
+                      curriculum=False).validate()
     train_single_agent(sc, replace(cfg, updates=1), SafetyConfig(), tmp_path / "before", progress=False)
     history = train_single_agent(sc, cfg, SafetyConfig(), tmp_path / "run", progress=False)
     env = LandingEnv(sc, 200, SafetyConfig())

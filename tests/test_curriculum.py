@@ -106,9 +106,15 @@ def test_the_stage_advances_at_its_gate_shows_everywhere_and_resumes(tmp_path, m
     assert [[m[k] for k in keys] for m in straight] == [[m[k] for k in keys] for m in resumed]
 
 
-def test_the_last_stage_drops_the_learning_rate_then_ends_on_a_plateau(tmp_path):
-    sc = load("single")  # no landings in 12 tiny updates: nothing ever improves after the first
-    cfg = replace(TINY, updates=50, patience=2, lr_drops=1, checkpoint_every=50)
+def test_the_last_stage_drops_the_learning_rate_then_ends_on_a_plateau(tmp_path, monkeypatch):
+    sc = load("single")  # no landings in these tiny updates: nothing ever improves after the first
+    cfg = replace(TINY, updates=8, patience=2, lr_drops=1, checkpoint_every=50)
+    # Before the gate is met the plateau neither lowers the learning rate nor ends the run.
+    unmet = train(sc, cfg, None, tmp_path / "unmet", progress=False)
+    assert len(unmet) == 8 and {m["lr_scale"] for m in unmet} == {1.0}
+    assert "finished" not in json.loads((tmp_path / "unmet" / "checkpoint.json").read_text())
+    monkeypatch.setattr(curriculum, "gate_met", lambda success, gate, window: True)  # a stand-in: met at once
+    cfg = replace(cfg, updates=50)
     history = train(sc, cfg, None, tmp_path / "run", progress=False)
     scales = [m["lr_scale"] for m in history]
     assert len(history) < 50 and scales[0] == 1.0 and scales[-1] == pytest.approx(1 / 3)

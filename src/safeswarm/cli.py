@@ -349,8 +349,6 @@ def _train_setup(args: argparse.Namespace):
                                                "action_frame", "checkpoint_every", "devices", "init_actor", "critic",
                                                "curriculum", "patience")
                  if getattr(args, k) is not None}
-    if args.algo in SINGLE_AGENT:
-        overrides.setdefault("updates", SINGLE_AGENT_UPDATES)
     if args.init_actor:
         from safeswarm.policies.pretrained import policy_folder
 
@@ -372,7 +370,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         from safeswarm.train.baselines import check_single_agent, train_single_agent
 
         check_single_agent(sc, cfg)
-        history = train_single_agent(sc, cfg, _safety(safety), out, progress=not args.quiet)
+        print(f"train {sc.name}: {cfg.algo} (rejax), safety {safety}, {cfg.worlds} worlds x {cfg.rollout} steps per "
+              f"update, seed {cfg.seed}, into {out}", flush=True)
+        history = train_single_agent(sc, cfg, _safety(safety), out, progress=not args.quiet,
+                                     announce=lambda text: print(text, flush=True))
     else:
         print(f"train {sc.name}: {cfg.algo}, safety {safety}, {cfg.worlds} worlds x {cfg.rollout} steps per update "
               f"on {cfg.devices} device(s), seed {cfg.seed}, into {out}", flush=True)
@@ -389,10 +390,6 @@ def cmd_train(args: argparse.Namespace) -> int:
     which = f", update {kept['update']}: {kept['selected']}" if "selected" in kept else ""
     print(f"policy: {out / 'policy.json'}{which} (evaluate with --policy {out})")
     return 0
-
-
-SINGLE_AGENT_UPDATES = 200
-"""--updates for rejax's PPO and TD3 when not given (theirs have no curriculum or early end)."""
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -573,7 +570,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="mappo (centralised critic), ippo (local critic), marlander (MAPPO with no safety layer "
                          "at up to 3 m/s, as MARLander), or the single-agent baselines ppo and "
                          "td3 (rejax's; one-drone scenarios such as obstacles; an update is worlds x rollout "
-                         "steps) (default: mappo)")
+                         "steps, and the curriculum judges them on an evaluation every --checkpoint-every "
+                         "updates) (default: mappo)")
     tr.add_argument("--safety", choices=["cbf", "none"],
                     help="safety layer between policy and drone (default: cbf; none for --algo marlander)")
     tr.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -585,7 +583,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--rollout", type=_positive_int, help="steps per world per update (default: 16)")
     tr.add_argument("--updates", type=_positive_int,
                     help="the budget: updates in all, over every stage (default: 2000; the run usually ends "
-                         "earlier, see --patience; ppo and td3: 200)")
+                         "earlier, see --patience)")
     tr.add_argument("--curriculum", action=argparse.BooleanOptionalAction,
                     help="success-gated stages from one drone near its pad to the scenario: solo, swarm "
                          "(still pads, no people), the scenario (default: on, off with --init-actor)")
@@ -607,8 +605,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="XLA host devices sharing the worlds, data parallel (default: every core this "
                          "process may use, at most the largest divisor of --worlds)")
     tr.add_argument("--init-actor", help="start the actor from this policy (run folder or pretrained:NAME): "
-                                         "a curriculum, e.g. single, then static; ppo and td3 start "
-                                         "from a policy of their own learner")
+                                         "your own curriculum, e.g. single, then static; ppo and td3 "
+                                         "start from a policy of their own learner")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=cmd_train)
 

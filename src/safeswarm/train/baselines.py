@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import time
 from pathlib import Path
 
@@ -34,7 +35,7 @@ from safeswarm.errors import SafeSwarmError
 from safeswarm.files import write_text_atomic
 from safeswarm.safety.barriers import SafetyConfig
 from safeswarm.scenario.spec import Scenario
-from safeswarm.train import checkpoint
+from safeswarm.train import checkpoint, curriculum
 from safeswarm.train.config import SINGLE_AGENT, TrainConfig
 from safeswarm.train.networks import ACTOR_INPUT
 from safeswarm.train.normalize import RunningStats
@@ -159,13 +160,6 @@ def save_policy(out: Path, algo, ts, sc: Scenario, cfg: TrainConfig, obs_size: i
     checkpoint.save(out, "policy", tree, meta)
 
 
-def score(m: dict) -> list[float]:
-    """How an evaluation ranks (greater is better): success, then fewer collisions, then precision."""
-    precision = m.get("precision_cm")
-    return [float(m["success_rate"]), -float(m["collision_rate"]),
-            -float(precision) if precision is not None else -1e9]  # no landing: worse than any
-
-
 def _evaluator(sc: Scenario, safety: SafetyConfig | None, cfg: TrainConfig, algo, ts, episodes: int, seed: int):
     """ts → the evaluator's summary of `episodes` deterministic episodes of the training scenario."""
     from safeswarm.evaluation.runner import run_episodes
@@ -183,61 +177,130 @@ def _evaluator(sc: Scenario, safety: SafetyConfig | None, cfg: TrainConfig, algo
     return metrics
 
 
+def with_learning_rate(ts, tx):
+    """`ts` whose actor and critic step with `tx` (rejax's chain(clip, adam) at another learning
+    rate): Adam's moments are the same arrays whatever the rate, so they carry over."""
+    for name in ("actor_ts", "critic_ts"):
+        old = getattr(ts, name)
+        if jax.tree_util.tree_structure(tx.init(old.params)) != jax.tree_util.tree_structure(old.opt_state):
+            raise SafeSwarmError("rejax's optimiser is not chain(clip, adam): cannot lower its learning rate")
+        ts = ts.replace(**{name: old.replace(tx=tx)})
+    return ts
+
+
+def _stage_learner(stage: curriculum.Stage, index: int, cfg: TrainConfig, safety: SafetyConfig | None):
+    """One stage's environment, rejax learner, fresh train state (its own key stream) and evaluator."""
+    env = SingleDroneLanding(stage.scenario, safety, pad_frame=cfg.pad_frame)  # refuses more than one drone
+    algo = make_algo(cfg, env)
+    key = jax.random.key(cfg.seed) if index == 0 else jax.random.fold_in(jax.random.key(cfg.seed), index)
+    ts = init_state(algo, key)
+    evaluate = _evaluator(stage.scenario, safety, cfg, algo, ts, EVAL_EPISODES, cfg.seed + 10_000)
+    return env, algo, ts, evaluate
+
+
 def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path,
-                       progress: bool = True, stop_after: int | None = None) -> list[dict]:
-    """Run (or resume) `cfg.updates` chunks of rejax's PPO or TD3 in `out`."""
-    from safeswarm.train.run import check_init_actor, prepare_folder
+                       progress: bool = True, stop_after: int | None = None, announce=None) -> list[dict]:
+    """Run (or resume) up to `cfg.updates` chunks of rejax's PPO or TD3 in `out`, through the
+    curriculum's stages toward `sc` as MAPPO's runs go (`train.run.train`): the same stages,
+    gate, plateau rule and kept policy, judged on the evaluations (one every
+    `checkpoint_every` chunks), the actor and normaliser carried from stage to stage."""
+    import optax
+
+    from safeswarm.train.run import check_init_actor, describe_plan, ignoring_unseen_inputs, prepare_folder
 
     check_init_actor(cfg)
-    env = SingleDroneLanding(sc, safety, pad_frame=cfg.pad_frame)  # refuses a scenario with more than one drone
-    algo = make_algo(cfg, env)
-    ts = init_state(algo, jax.random.key(cfg.seed))
-    if cfg.init_actor:
+    plan = curriculum.stages(sc) if cfg.curriculum else [curriculum.Stage(sc.name, sc)]
+    meta = checkpoint.read_meta(out, "checkpoint") if (out / "checkpoint.json").exists() else {}
+    index = min(int(meta.get("stage", 0)), len(plan) - 1)
+    env, algo, ts, evaluate = _stage_learner(plan[index], index, cfg, safety)
+    if cfg.init_actor and not meta:
         ts = start_actor_from(Path(cfg.init_actor), algo, ts, env.env, cfg)
     prepare_folder(sc, cfg, safety, out)
     log_path = out / "metrics.jsonl"
     history: list[dict] = []
-    start, best = 0, None
-    if (out / "checkpoint.json").exists():
-        ts, meta = checkpoint.load(out, "checkpoint", ts)
-        start, best = int(meta["update"]), meta.get("best")
+    txs: dict[float, object] = {}
+
+    def at_rate(ts, scale: float):
+        if scale == 1.0:
+            return ts
+        if scale not in txs:  # one object per rate: the jitted step compiles once for each
+            txs[scale] = optax.chain(optax.clip(cfg.max_grad_norm), optax.adam(learning_rate=cfg.lr * scale))
+        return with_learning_rate(ts, txs[scale])
+
+    lr_scale = float(meta.get("lr_scale", 1.0))
+    if meta:
+        ts, _ = checkpoint.load(out, "checkpoint", at_rate(ts, lr_scale))
         if log_path.exists():
-            history = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()][:start]
+            history = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()][:int(meta["update"])]
         write_text_atomic(log_path, "".join(json.dumps(h) + "\n" for h in history))
+    start = int(meta.get("update", 0))
+    kept = checkpoint.read_meta(out, "policy") if (out / "policy.json").exists() else {}
+    course = curriculum.Course(len(plan), cfg.gate, cfg.gate_window, cfg.patience, cfg.lr_drops,
+                               every=cfg.checkpoint_every, history=history, index=index, lr_scale=lr_scale,
+                               best=tuple(kept["score"]) if "score" in kept and kept.get("stage") == len(plan) - 1
+                               else None, finished=meta.get("finished"))
+    if announce is not None:
+        announce(describe_plan(plan, cfg, every=cfg.checkpoint_every)
+                 + (f" (finished: {course.finished})" if course.finished else ""))
     chunk = cfg.worlds * cfg.rollout
     step = jax.jit(lambda ts: algo.train(train_state=ts)[0])
-    evaluate = _evaluator(sc, safety, cfg, algo, ts, EVAL_EPISODES, cfg.seed + 10_000)
     end = cfg.updates if stop_after is None else min(cfg.updates, start + stop_after)
+    if course.finished:
+        end = start
     bar = tqdm(total=cfg.updates, initial=start, unit="chunk", disable=not progress, desc=f"{cfg.algo} {sc.name}")
-    t0 = time.perf_counter()
+    t0 = time.perf_counter() - (history[-1]["wall_s"] if history else 0.0)
     board = SummaryWriter(str(out / "tb"), purge_step=start * chunk + 1)
     with open(log_path, "a") as log, contextlib.closing(board):
         for u in range(start, end):
             ts = step(ts)
-            last = (u + 1) % cfg.checkpoint_every == 0 or u + 1 == end
-            m = {"update": u + 1, "agent_steps": (u + 1) * chunk, "wall_s": time.perf_counter() - t0}
-            if last:
+            scored = (u + 1) % cfg.checkpoint_every == 0 or u + 1 == end
+            m = {"update": u + 1, "agent_steps": (u + 1) * chunk, "wall_s": time.perf_counter() - t0,
+                 "stage": index, "stage_name": plan[index].name, "lr_scale": course.lr_scale}
+            keep, event = False, ""
+            if scored:
                 summary = evaluate(ts)
                 m.update({k: summary[k] for k in ("success_rate", "drone_success_rate", "collision_rate",
                                                   "precision_cm", "time_s")})
+                m["precision_cm"] = math.nan if m["precision_cm"] is None else m["precision_cm"]
+                m["time_s"] = math.nan if m["time_s"] is None else m["time_s"]
                 for k in ("success_rate", "collision_rate"):
                     board.add_scalar(f"train/{k}", m[k], m["agent_steps"])
-                bar.set_postfix(success=f"{m['success_rate']:.0%}", collide=f"{m['collision_rate']:.0%}")
+                board.add_scalar("train/stage", index, m["agent_steps"])
+                board.add_scalar("train/lr", cfg.lr * course.lr_scale, m["agent_steps"])
+                bar.set_postfix(stage=f"{index + 1}/{len(plan)} {plan[index].name}",
+                                success=f"{m['success_rate']:.0%}", collide=f"{m['collision_rate']:.0%}")
+                keep, event = course.observe(m)
             history.append(m)
             log.write(json.dumps(m) + "\n")
             log.flush()
             bar.update(1)
-            if last:
-                board.flush()
-                # The policy before the checkpoint that records it: killed in between, the
-                # resumed run repeats this update exactly and writes the same policy again.
-                if best is None or score(m) > best["score"]:
-                    best = {"update": u + 1, "score": score(m)}
-                    save_policy(out, algo, ts, sc, cfg, env.env.obs_size,
-                                {"update": u + 1, "selected": f"best of the run's evaluations ({EVAL_EPISODES} "
-                                                              "episodes of the training scenario)"})
-                checkpoint.save(out, "checkpoint", ts, {"update": u + 1, "scenario": sc.name, "algo": cfg.algo,
-                                                        "best": best})
+            if not scored:
+                continue
+            board.flush()
+            # The policy before the checkpoint that records it: killed in between, the resumed
+            # run repeats this chunk exactly and writes the same policy again.
+            if keep or index < len(plan) - 1:
+                save_policy(out, algo, ts, plan[index].scenario, cfg, env.env.obs_size,
+                            {"update": u + 1, "stage": index, **({"score": list(course.best), "selected":
+                             f"best evaluated success, then touchdown error ({EVAL_EPISODES} episodes of "
+                             f"{plan[index].name} per evaluation)"} if keep else {})})
+            if event == "advance":  # the next stage: its own worlds, a fresh critic; the actor flies on
+                tree = ignoring_unseen_inputs(to_policy_tree(algo, ts, env.env.obs_size)[0])
+                index += 1
+                env, algo, ts, evaluate = _stage_learner(plan[index], index, cfg, safety)
+                ts = from_policy_tree(algo, ts, tree, env.env.obs_size)
+                step = jax.jit(lambda ts: algo.train(train_state=ts)[0])
+                if progress:
+                    tqdm.write(f"update {u + 1}: stage {index + 1}/{len(plan)}, {plan[index].name}")
+            elif event == "drop":
+                ts = at_rate(ts, course.lr_scale)
+            ck = {"update": u + 1, "scenario": sc.name, "algo": cfg.algo, "stage": index,
+                  "stage_name": plan[index].name, "lr_scale": course.lr_scale}
+            if course.finished:
+                ck["finished"] = course.finished
+            checkpoint.save(out, "checkpoint", ts, ck)
+            if course.finished:
+                break
     bar.close()
     return history
 

@@ -22,7 +22,7 @@ with it the critic's input, changes size with the drone count).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 from safeswarm.errors import SafeSwarmError
 from safeswarm.scenario.spec import Scenario
@@ -149,3 +149,88 @@ def replay(plateau: Plateau, history: list[dict]) -> bool:
         answer = plateau.update([h["success_rate"] for h in seen], [h.get("precision_cm", math.nan) for h in seen],
                                 [h.get("time_s", math.nan) for h in seen])
     return answer
+
+
+@dataclass
+class Course:
+    """Where a run stands on its stages, and what comes next. Fed each scored metrics line
+    (`observe`), it says whether the line's policy is the best yet on the last stage (the one to
+    keep: smoothed training success, then touchdown error) and whether the run moves to the next
+    stage, drops its learning rate to a third, or ends (on the last stage, once it has met the
+    gate and then stopped improving). Built from a run's `history` of metrics
+    lines, so a resumed run decides exactly as the uninterrupted one would have.
+
+    Counts are in updates; a learner scored only every `every` updates (rejax's, at its
+    evaluations) has them divided by `every` (rounded up; a window of at least one)."""
+
+    stages: int
+    gate: float
+    window: int
+    patience: int
+    lr_drops: int
+    every: int = 1
+    history: list = field(default_factory=list)
+    index: int = 0
+    lr_scale: float = 1.0
+    best: tuple | None = None
+    finished: str | None = None
+
+    def __post_init__(self) -> None:
+        self.history = [h for h in self.history if "success_rate" in h]
+        self.index = min(self.index, self.stages - 1)
+        self._restart()
+
+    def _n(self, updates: int) -> int:
+        return math.ceil(updates / self.every)
+
+    @property
+    def last(self) -> bool:
+        return self.index == self.stages - 1
+
+    def _lines(self) -> list[dict]:
+        """This stage's lines (on the last stage, those at the current learning rate)."""
+        return [h for h in self.history if h.get("stage", 0) == self.index
+                and (not self.last or h.get("lr_scale", 1.0) == self.lr_scale)]
+
+    def _of_stage(self, key: str) -> list[float]:
+        return [h.get(key, math.nan) for h in self.history if h.get("stage", 0) == self.index]
+
+    def _restart(self) -> None:
+        """The stage's plateau tracker and first gate, as the run had them after its lines."""
+        w = max(1, self._n(self.window))
+        self.plateau = Plateau(self._n(self.patience if self.last else STAGE_PATIENCE), w)
+        replay(self.plateau, self._lines())
+        success = self._of_stage("success_rate")
+        self.gate_at = next((i for i in range(1, len(success) + 1) if gate_met(success[:i], self.gate, w)), None)
+
+    def score(self) -> tuple[float, float]:
+        w = max(1, self._n(self.window))
+        return (round(smoothed(self._of_stage("success_rate"), w), 2),
+                -landed_mean(self._of_stage("precision_cm"), w))
+
+    def observe(self, line: dict) -> tuple[bool, str]:
+        """(keep, event): keep — the policy of this line is the best so far on the last stage (a
+        tie: the later, more trained); event — "advance", "drop", "finish" or ""."""
+        self.history.append(line)
+        keep = False
+        if self.last and (self.best is None or self.score() >= self.best):
+            self.best, keep = self.score(), True
+        flat = self.plateau.update(*([h.get(k, math.nan) for h in self._lines()]
+                                     for k in ("success_rate", "precision_cm", "time_s")))
+        success = self._of_stage("success_rate")
+        met = gate_met(success, self.gate, max(1, self._n(self.window)))
+        self.gate_at = self.gate_at or (len(success) if met else None)
+        if not self.last:
+            if met and (flat or len(success) - self.gate_at >= self._n(STAGE_SETTLE)):
+                self.index += 1
+                self._restart()
+                return keep, "advance"
+        elif self.patience and flat and self.gate_at is not None:
+            # Before the gate a lower learning rate only stalls a policy still finding its way.
+            if round(-math.log(self.lr_scale, 3)) < self.lr_drops:
+                self.lr_scale /= 3
+                self.plateau.reset()
+                return keep, "drop"
+            self.finished = "plateau"
+            return keep, "finish"
+        return keep, ""

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import time
 from pathlib import Path
 
@@ -128,13 +127,17 @@ def _stage_runner(stage: curriculum.Stage, index: int, cfg: TrainConfig, safety:
     return env, algo, algo.init(key)
 
 
-def describe_plan(plan: list[curriculum.Stage], cfg: TrainConfig) -> str:
-    """What a run will do, printed before it starts: its stages, gate, budget and end rule."""
+def describe_plan(plan: list[curriculum.Stage], cfg: TrainConfig, every: int = 1) -> str:
+    """What a run will do, printed before it starts: its stages, gate, budget and end rule
+    (`every`: updates between the learner's scores, as `curriculum.Course` has it)."""
     names = " -> ".join(st.name for st in plan)
+    if every > 1:
+        names += f" (judged on an evaluation every {every} updates)"
     gate = (f"; a stage is done at {cfg.gate:.0%} training success over {cfg.gate_window} updates once it "
             f"stops improving for {curriculum.STAGE_PATIENCE} updates (at most {curriculum.STAGE_SETTLE} past "
             "the gate)" if len(plan) > 1 else "")
-    end = (f"; ends earlier once {plan[-1].name}'s success, precision and landing time stop improving for "
+    end = (f"; ends earlier once {plan[-1].name} has met the gate and its success, precision and landing time "
+           f"stop improving for "
            f"{cfg.patience} updates after {cfg.lr_drops} learning-rate drop(s) (x1/3 each)" if cfg.patience else "")
     return f"stages: {names}{gate}; budget {cfg.updates} updates in all{end}"
 
@@ -170,46 +173,17 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
         if log_path.exists():  # lines written after the checkpoint are redone
             history = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()][:done]
         write_text_atomic(log_path, "".join(json.dumps(h) + "\n" for h in history))
-    lr_scale = float(meta.get("lr_scale", 1.0))
-    finished = meta.get("finished")
+    kept = checkpoint.read_meta(out, "policy") if (out / "policy.json").exists() else {}
+    course = curriculum.Course(len(plan), cfg.gate, cfg.gate_window, cfg.patience, cfg.lr_drops, history=history,
+                               index=index, lr_scale=float(meta.get("lr_scale", 1.0)),
+                               best=tuple(kept["score"]) if "score" in kept and kept.get("stage") == len(plan) - 1
+                               else None, finished=meta.get("finished"))
     if announce is not None:
-        announce(describe_plan(plan, cfg) + (f" (finished: {finished})" if finished else ""))
+        announce(describe_plan(plan, cfg) + (f" (finished: {course.finished})" if course.finished else ""))
     start = int(rs.update)
     end = cfg.updates if stop_after is None else min(cfg.updates, start + stop_after)
-    if finished:
+    if course.finished:
         end = start
-
-    last = len(plan) - 1
-
-    def lines() -> list[dict]:
-        """This stage's metrics lines (on the last stage, those at the current learning rate)."""
-        return [h for h in history if h.get("stage", 0) == index
-                and (index < last or h.get("lr_scale", 1.0) == lr_scale)]
-
-    def of_stage(key: str) -> list[float]:
-        return [h.get(key, math.nan) for h in history if h.get("stage", 0) == index]
-
-    def tracker() -> curriculum.Plateau:
-        """The stage's plateau tracker, as the run had it after its lines so far."""
-        plateau = curriculum.Plateau(cfg.patience if index == last else curriculum.STAGE_PATIENCE, cfg.gate_window)
-        curriculum.replay(plateau, lines())
-        return plateau
-
-    def first_gate() -> int | None:
-        success = of_stage("success_rate")
-        return next((i for i in range(1, len(success) + 1)
-                     if curriculum.gate_met(success[:i], cfg.gate, cfg.gate_window)), None)
-
-    plateau, gate_at = tracker(), first_gate()
-
-    # On the last stage the policy kept is the best so far by training success, then touchdown
-    # error (smoothed over the gate's window): a late slump does not replace it.
-    kept = checkpoint.read_meta(out, "policy") if (out / "policy.json").exists() else {}
-    best = tuple(kept["score"]) if "score" in kept and kept.get("stage") == len(plan) - 1 else None
-
-    def score() -> tuple[float, float]:
-        return (round(curriculum.smoothed(of_stage("success_rate"), cfg.gate_window), 2),
-                -curriculum.landed_mean(of_stage("precision_cm"), cfg.gate_window))
 
     bar = tqdm(total=cfg.updates, initial=start, unit="upd", disable=not progress, desc=f"train {sc.name}")
     t0 = time.perf_counter() - (history[-1]["wall_s"] if history else 0.0)
@@ -218,11 +192,11 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
     board = SummaryWriter(str(out / "tb"), purge_step=steps + 1)
     with open(log_path, "a") as log, contextlib.closing(board):
         for u in range(start, end):
-            rs, metrics = algo.iterate(rs, lr_scale)
+            rs, metrics = algo.iterate(rs, course.lr_scale)
             m = {k: float(v) for k, v in jax.device_get(metrics).items()}
             steps += cfg.worlds * cfg.rollout * env.n_agents
             m.update(update=u + 1, agent_steps=steps, wall_s=time.perf_counter() - t0, stage=index,
-                     stage_name=plan[index].name, lr_scale=lr_scale)
+                     stage_name=plan[index].name, lr_scale=course.lr_scale)
             history.append(m)
             log.write(json.dumps(m) + "\n")
             log.flush()
@@ -230,31 +204,19 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
                 if m[k] == m[k]:  # NaN (no landing to measure) is left out of the curves
                     board.add_scalar(f"train/{k}", m[k], steps)
             board.add_scalar("train/stage", index, steps)
-            board.add_scalar("train/lr", cfg.lr * lr_scale, steps)
+            board.add_scalar("train/lr", cfg.lr * course.lr_scale, steps)
             bar.set_postfix(stage=f"{index + 1}/{len(plan)} {plan[index].name}", success=f"{m['success_rate']:.0%}",
                             collide=f"{m['collision_rate']:.0%}", reward=f"{m['reward']:.3f}")
             bar.update(1)
             stop = stop_when is not None and stop_when(history)
-            if index == last and (best is None or score() >= best):  # a tie: the later, more trained
-                best = score()
+            # On the last stage the policy kept is the best so far: a late slump does not replace it.
+            keep, event = course.observe(m)
+            if keep:
                 save_policy(out, algo, rs.learner, plan[index].scenario, cfg,
-                            {"update": u + 1, "stage": index, "score": list(best),
+                            {"update": u + 1, "stage": index, "score": list(course.best),
                              "selected": f"best training success, then touchdown error, over {cfg.gate_window} "
                                          f"updates of {plan[index].name}"})
-            flat = plateau.update(*([h.get(k, math.nan) for h in lines()]
-                                    for k in ("success_rate", "precision_cm", "time_s")))
-            advance = False
-            if index < last:
-                met = curriculum.gate_met(of_stage("success_rate"), cfg.gate, cfg.gate_window)
-                gate_at = gate_at or (len(of_stage("success_rate")) if met else None)
-                advance = met and (flat or len(of_stage("success_rate")) - gate_at >= curriculum.STAGE_SETTLE)
-            elif cfg.patience and flat:
-                if round(-math.log(lr_scale, 3)) < cfg.lr_drops:
-                    lr_scale /= 3
-                    plateau.reset()
-                else:
-                    finished = "plateau"
-            if advance:
+            if event == "advance":
                 # The next stage: its own worlds, a fresh critic; the actor flies on.
                 index += 1
                 prev = rs.learner
@@ -262,19 +224,18 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
                 carried = ignoring_unseen_inputs({"actor": prev.params.actor, "obs_stats": prev.obs_stats})
                 rs = rs.replace(update=jnp.array(u + 1), learner=rs.learner.replace(
                     params=rs.learner.params.replace(actor=carried["actor"]), obs_stats=carried["obs_stats"]))
-                plateau, gate_at = tracker(), None
                 if progress:
                     tqdm.write(f"update {u + 1}: stage {index + 1}/{len(plan)}, {plan[index].name}")
-            if (u + 1) % cfg.checkpoint_every == 0 or u + 1 == end or stop or advance or finished:
+            if (u + 1) % cfg.checkpoint_every == 0 or u + 1 == end or stop or event:
                 board.flush()  # every event up to a checkpoint is on disk before it
                 ck = {"update": u + 1, "scenario": sc.name, "stage": index, "stage_name": plan[index].name,
-                      "lr_scale": lr_scale}
-                if finished:
-                    ck["finished"] = finished
+                      "lr_scale": course.lr_scale}
+                if course.finished:
+                    ck["finished"] = course.finished
                 checkpoint.save(out, "checkpoint", rs, ck)
-                if index < last or advance:  # an earlier stage's policy: the latest
+                if index < len(plan) - 1 or event == "advance":  # an earlier stage's policy: the latest
                     save_policy(out, algo, rs.learner, plan[index].scenario, cfg, {"update": u + 1, "stage": index})
-            if stop or finished:
+            if stop or course.finished:
                 break
     bar.close()
     return history
