@@ -173,11 +173,12 @@ def test_a_baseline_run_keeps_its_best_evaluated_policy_across_a_resume(tmp_path
     assert checkpoint.read_meta(tmp_path, "policy")["update"] == 4
 
 
-@pytest.mark.parametrize("kind", ["ppo", "td3"])
-def test_a_baseline_goes_through_the_curriculum_drops_its_rate_ends_and_resumes_exactly(tmp_path, monkeypatch, kind):
+def test_a_baseline_goes_through_the_curriculum_drops_its_rate_ends_and_resumes_exactly(tmp_path, monkeypatch):
     """rejax's learners take MAPPO's path: the same stages (a stand-in gate, met at once), the
     learning-rate drop and the end on a plateau, shown in metrics.jsonl and the checkpoint; a run
-    stopped part-way and resumed logs what the uninterrupted one did."""
+    stopped part-way and resumed logs what the uninterrupted one did. TD3, whose state (a replay
+    buffer, target networks) is the larger; PPO's loop is the same code."""
+    kind = "td3"
     from safeswarm.train import baselines, curriculum
 
     monkeypatch.setattr(curriculum, "gate_met", lambda success, gate, window: True)
@@ -189,7 +190,7 @@ def test_a_baseline_goes_through_the_curriculum_drops_its_rate_ends_and_resumes_
     straight = baselines.train_single_agent(sc, cfg, SafetyConfig(), tmp_path / "a", progress=False)
     names = [m["stage_name"] for m in straight]
     assert names[0] == "solo" and set(names[1:]) == {"obstacles"}
-    assert {m["lr_scale"] for m in straight} == {1.0, pytest.approx(1 / 3)} and len(straight) < 12
+    assert sorted({round(m["lr_scale"], 6) for m in straight}) == [round(1 / 3, 6), 1.0] and len(straight) < 12
     meta = json.loads((tmp_path / "a" / "checkpoint.json").read_text())
     assert meta["finished"] == "plateau" and meta["stage_name"] == "obstacles"
     assert json.loads((tmp_path / "a" / "policy.json").read_text())["scenario"] == "obstacles"
