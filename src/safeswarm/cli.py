@@ -492,8 +492,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("eval", help="evaluate a policy over many episodes",
                         description="Run N episodes of a policy and print success, precision, "
                                     "time and collisions with 95 %% intervals.")
-    ev.add_argument("--policy", default="apf",
-                    help="apf | random | hover | pretrained:NAME | a training run folder (default: apf)")
+    ev.add_argument("--policy", default="pretrained:static",
+                    help="pretrained:NAME | a training run folder | apf | random | hover "
+                         "(default: pretrained:static, SafeSwarm's shipped policy)")
     ev.add_argument("--scenario", **SCENARIO_ARG)
     ev.add_argument("--episodes", type=_positive_int, default=1000, help="episodes (default: 1000)")
     ev.add_argument("--seed", type=int, default=0, help="evaluation seed (default: 0)")
@@ -551,7 +552,8 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Fly N episodes of a policy (the evaluator's episodes of that seed), save "
                                     "every step's positions to OUT/recording.npz, and draw the paper's 3D "
                                     "trajectory figure and a top-down animation of each.")
-    rc.add_argument("--policy", default="apf", help="apf, random, hover, pretrained:NAME or a run folder")
+    rc.add_argument("--policy", default="pretrained:static",
+                    help="pretrained:NAME, a run folder, apf, random or hover (default: pretrained:static)")
     rc.add_argument("--scenario", **SCENARIO_ARG)
     rc.add_argument("--safety", **SAFETY_ARG)
     rc.add_argument("--episodes", type=_positive_int, default=1, help="(default: 1)")
