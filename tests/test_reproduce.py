@@ -50,18 +50,43 @@ def test_report_builds_from_a_tiny_suite_and_renders_in_chromium(tmp_path):
     assert len(decoded) == len(images) >= 1 and set(decoded) == {"1"}, decoded
 
 
-def test_significance_needs_disjoint_intervals():
+def test_a_difference_is_marked_by_a_paired_test_on_the_same_episodes():
+    """Rows fly the same episodes: McNemar's exact test on success (only the episodes where
+    the two differ count), a sign-flip test on touchdown error. Overlapping 95 % intervals can
+    still differ when paired, and a tiny rate difference made of few discordant pairs does not."""
+    import numpy as np
+
+    from safeswarm.evaluation.stats import mcnemar, wilson
+
     base = suite.Method("safeswarm", "S", "x", "cbf")
     other = suite.Method("apf", "A", "apf", "none")
-    row = lambda m, ci: suite.Row(m, "static", {"success_ci95": ci, "precision_ci95": None,
-                                                "time_ci95": None, "collision_ci95": [0, 0.1]})
-    rows = [row(base, [0.90, 0.97]), row(other, [0.80, 0.91])]
-    suite._mark_significance(rows)
-    assert rows[1].significant["success_ci95"] is False  # overlap: not significant
-    rows = [row(base, [0.90, 0.97]), row(other, [0.70, 0.85])]
-    suite._mark_significance(rows)
-    assert rows[1].significant["success_ci95"] is True
-    assert rows[1].significant["precision_ci95"] is False  # no interval: never significant
+    n = 200
+    ours = np.ones(n, bool)
+    ours[:10] = False  # 95 %
+    theirs = ours.copy()
+    theirs[10:20] = False  # 90 %: 10 more failures, none fewer — intervals overlap, pairs do not agree
+    lo_ours, _ = wilson(int(ours.sum()), n)
+    _, hi_theirs = wilson(int(theirs.sum()), n)
+    assert hi_theirs > lo_ours  # the old rule (disjoint intervals) would not mark it
+    err = np.random.default_rng(0).uniform(1, 2, n)
+
+    def outcomes(success, precision):
+        return {"success": success, "collision": np.zeros(n, bool), "precision_cm": precision,
+                "time_s": np.full(n, np.nan)}
+
+    rows = [suite.Row(base, "static", {}), suite.Row(other, "static", {})]
+    suite._mark_significance(rows, {0: outcomes(ours, err), 1: outcomes(theirs, err + 0.5)})
+    assert rows[1].significant["success_ci95"] is True and rows[1].p_values["success_ci95"] < 0.01
+    assert rows[1].significant["precision_ci95"] is True
+    assert rows[1].significant["collision_ci95"] is False  # no discordant pair
+    assert rows[1].significant["time_ci95"] is False  # no landing time to compare: never marked
+    close = ours.copy()
+    close[10:13] = False  # 3 more failures, all one way: p = 0.25
+    rows = [suite.Row(base, "static", {}), suite.Row(other, "static", {})]
+    suite._mark_significance(rows, {0: outcomes(ours, err), 1: outcomes(close, err)})
+    assert rows[1].significant == {"success_ci95": False, "collision_ci95": False, "precision_ci95": False,
+                                   "time_ci95": False}
+    assert mcnemar(close, ours) == 0.25
 
 
 def test_train_plan_retrains_each_shipped_policy_once_in_dependency_order(tmp_path):

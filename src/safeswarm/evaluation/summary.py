@@ -87,3 +87,18 @@ def format_table(s: dict) -> str:
     ]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+def per_episode(m: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Each episode's outcome, for paired tests between methods flown on the same episodes:
+    success (every drone landed) and collision (any), and the mean touchdown error (cm) and
+    landing time (s) of its landed drones (NaN where none landed)."""
+    landed = m["success"]
+    count = landed.sum(axis=1)
+
+    def mean_landed(x: np.ndarray) -> np.ndarray:
+        total = np.where(landed, x, 0.0).sum(axis=1)
+        return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+    return {"success": landed.all(axis=1), "collision": m["collisions"].any(axis=(1, 2)),
+            "precision_cm": mean_landed(m["error"] * 100.0), "time_s": mean_landed(m["time"])}

@@ -3,8 +3,8 @@ episodes of `static`, `moving` (3 obstacles each) and `crowd` — written as a r
 index.md and a self-contained index.html (tables beside the paper's published numbers, training
 curves, 3D trajectories, a top-down animation), results.json, and the command and versions.
 
-A method without a shipped policy is listed as such, never filled in. A difference from
-SafeSwarm is marked significant only when the two 95 % intervals do not overlap.
+A method without a shipped policy is listed as such, never filled in. Every row flies the same
+episodes, so a difference from SafeSwarm is marked only by a paired test (`paired_tests`).
 """
 
 from __future__ import annotations
@@ -58,7 +58,8 @@ class Row:
     scenario: str
     summary: dict | None = None  # None: no policy for it
     note: str = ""
-    significant: dict = field(default_factory=dict)
+    significant: dict = field(default_factory=dict)  # column (interval key) -> different from SafeSwarm
+    p_values: dict = field(default_factory=dict)  # column -> the paired test's p-value against SafeSwarm
 
 
 def _available(policy: str) -> bool:
@@ -332,7 +333,9 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
                 f.cancel()
             raise
     rows = slots
-    _mark_significance(rows)
+    from safeswarm.evaluation.summary import per_episode
+
+    _mark_significance(rows, {i: per_episode(f[1]) for i, f in flown.items()}, plan.seed)
 
     engines: list[dict] = []
     for name, policy in engine_policy.items():
@@ -392,20 +395,34 @@ def engine_rows(engines: list[dict]) -> list[list[str]]:
     return body
 
 
-def _disjoint(a, b) -> bool:
-    return a is not None and b is not None and (a[1] < b[0] or b[1] < a[0])
+LEVEL = 0.05
+"""A paired test's p-value below which a row is marked different from SafeSwarm's."""
+TESTS = {"success_ci95": "success", "collision_ci95": "collision", "precision_ci95": "precision_cm",
+         "time_ci95": "time_s"}
+"""The column (by its interval's key) each paired test marks, and the per-episode value it tests."""
 
 
-def _mark_significance(rows: list[Row]) -> None:
-    """Against SafeSwarm on the same scenario: a difference counts only where the 95 %
-    intervals are disjoint."""
-    ref = {r.scenario: r.summary for r in rows if r.method.key == "safeswarm" and r.summary}
-    for r in rows:
+def paired_tests(a: dict, b: dict, seed: int = 0) -> dict[str, float]:
+    """p-values of two methods flown on the same episodes (`evaluation.summary.per_episode`
+    of each): McNemar's exact test for success and collision, a sign-flip permutation test for
+    touchdown error and landing time."""
+    from safeswarm.evaluation.stats import mcnemar, paired_permutation
+
+    return {key: (mcnemar(a[v], b[v]) if v in ("success", "collision") else paired_permutation(a[v], b[v], seed))
+            for key, v in TESTS.items()}
+
+
+def _mark_significance(rows: list[Row], per_episode: dict[int, dict], seed: int = 0) -> None:
+    """Against SafeSwarm on the same scenario — the same episodes, so a paired test: a
+    difference counts where its p-value is below LEVEL. `per_episode`: row index → its
+    per-episode outcomes."""
+    ref = {r.scenario: i for i, r in enumerate(rows) if r.method.key == "safeswarm" and i in per_episode}
+    for i, r in enumerate(rows):
         base = ref.get(r.scenario)
-        if r.summary is None or base is None or r.method.key == "safeswarm":
+        if i not in per_episode or base is None or r.method.key == "safeswarm":
             continue
-        for key in ("success_ci95", "precision_ci95", "time_ci95", "collision_ci95"):
-            r.significant[key] = _disjoint(r.summary.get(key), base.get(key))
+        r.p_values = paired_tests(per_episode[i], per_episode[base], seed)
+        r.significant = {key: bool(p < LEVEL) for key, p in r.p_values.items()}
 
 
 # -- rendering ------------------------------------------------------------------------------
@@ -480,7 +497,9 @@ def write_report(out: Path, rows: list[Row], images: list[tuple[str, Path]], com
     info = versions()
     intro = (f"{episodes} episodes per row, evaluation seed {seed} (episodes never used in training), "
              f"95 % intervals: Wilson for rates, bootstrap for means. `*`: different from SafeSwarm "
-             f"on the same scenario with disjoint intervals. The paper's numbers come from 30 runs each.")
+             f"on the same episodes by a paired test, p < {LEVEL:g} (McNemar's exact test for success and "
+             f"collision rates, a sign-flip permutation test for precision and landing time). The paper's "
+             f"numbers come from 30 runs each.")
     md = ["# SafeSwarm: the paper's experiments, reproduced", "", intro, "",
           f"Command: `{command}` ({wall_s:.0f} s). Versions: "
           + ", ".join(f"{k} {v}" for k, v in info.items()) + ".", ""]
@@ -516,6 +535,7 @@ def write_report(out: Path, rows: list[Row], images: list[tuple[str, Path]], com
     results = {"command": command, "episodes": episodes, "seed": seed, "versions": info, "wall_s": wall_s,
                "rows": [{"method": r.method.key, "label": r.method.label, "scenario": r.scenario,
                          "policy": r.note, "summary": r.summary, "significant_vs_safeswarm": r.significant,
+                         "p_values_vs_safeswarm": r.p_values,
                          "paper": PAPER.get((r.method.key, r.scenario))} for r in rows],
                "engines": engines or []}
     for name, text in (("index.md", "\n".join(md) + "\n"), ("index.html", page),
