@@ -89,6 +89,35 @@ def test_a_difference_is_marked_by_a_paired_test_on_the_same_episodes():
     assert mcnemar(close, ours) == 0.25
 
 
+def test_retrained_rows_agree_with_the_shipped_unless_a_paired_test_says_otherwise(tmp_path):
+    """`reproduce --train`'s comparison: a retrained row that lands the same episodes agrees; one
+    that fails 12 more of them differs; the table and results.json say which."""
+    import numpy as np
+
+    n = 200
+    ok = np.ones(n, bool)
+    worse = ok.copy()
+    worse[:12] = False
+    err = np.full(n, 1.5)
+
+    def row(key, success):
+        r = suite.Row(suite.Method(key, key.upper(), "x", "cbf"), "static",
+                      {"success_rate": float(success.mean()), "precision_cm": 1.5})
+        r.outcomes = {"success": success, "collision": np.zeros(n, bool), "precision_cm": err,
+                      "time_s": np.full(n, 3.0)}
+        return r
+
+    shipped = [row("safeswarm", ok), row("apf", ok)]
+    retrained = [row("safeswarm", ok.copy()), row("apf", worse)]
+    agreement = suite.against_shipped(retrained, shipped)
+    assert [(a["method"], a["differs"]) for a in agreement] == [("safeswarm", []), ("apf", ["success"])]
+    md, _ = suite.write_report(tmp_path, [], [], "safeswarm reproduce --train", n, 0, 1.0, agreement=agreement)
+    text = md.read_text()
+    assert "1 of 2 rows agree" in text and "differs: success" in text and "| agrees |" in text
+    saved = json.loads((tmp_path / "results.json").read_text())["retrained_vs_shipped"]
+    assert [a["differs"] for a in saved] == [[], ["success"]]
+
+
 def test_train_plan_retrains_each_shipped_policy_once_in_dependency_order(tmp_path):
     from safeswarm.report.recipes import plan
 

@@ -166,8 +166,16 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     rows, engines, images = suite.run_suite(plan, pybullet_episodes=pb_episodes, workers=args.workers,
                                             out=out, animate=not args.no_animation, jobs=args.jobs,
                                             progress=not args.quiet)
+    agreement = None
+    if trained:
+        from dataclasses import replace
+
+        print("reproduce --train: the shipped policies on the same episodes, to compare", flush=True)
+        shipped, _, _ = suite.run_suite(replace(plan, trained=()), pybullet_episodes=0, workers=args.workers,
+                                        jobs=args.jobs, progress=not args.quiet)
+        agreement = suite.against_shipped(rows, shipped, args.seed)
     md, page = suite.write_report(out, rows, images, suite.command_line(), episodes, args.seed,
-                                  time.perf_counter() - t0, engines=engines)
+                                  time.perf_counter() - t0, engines=engines, agreement=agreement)
     print(suite.terminal_summary(rows))
     print(f"wrote {md}, {page} and {out / 'results.json'} in {time.perf_counter() - t0:.0f} s")
     return 0
@@ -339,7 +347,7 @@ def _train_setup(args: argparse.Namespace):
     from dataclasses import replace
 
     from safeswarm.scenario import load, with_fields
-    from safeswarm.train.config import SINGLE_AGENT, TrainConfig, train_variant
+    from safeswarm.train.config import TrainConfig, train_variant
     from safeswarm.world.layout import check_feasible
 
     sc, safety = train_variant(with_fields(load(args.scenario), args.set), args.algo, args.safety)

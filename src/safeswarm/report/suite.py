@@ -60,6 +60,7 @@ class Row:
     note: str = ""
     significant: dict = field(default_factory=dict)  # column (interval key) -> different from SafeSwarm
     p_values: dict = field(default_factory=dict)  # column -> the paired test's p-value against SafeSwarm
+    outcomes: dict | None = field(default=None, repr=False)  # per-episode outcomes (not written out)
 
 
 def _available(policy: str) -> bool:
@@ -335,7 +336,9 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
     rows = slots
     from safeswarm.evaluation.summary import per_episode
 
-    _mark_significance(rows, {i: per_episode(f[1]) for i, f in flown.items()}, plan.seed)
+    for i, f in flown.items():
+        rows[i].outcomes = per_episode(f[1])
+    _mark_significance(rows, {i: r.outcomes for i, r in enumerate(rows) if r.outcomes is not None}, plan.seed)
 
     engines: list[dict] = []
     for name, policy in engine_policy.items():
@@ -425,6 +428,39 @@ def _mark_significance(rows: list[Row], per_episode: dict[int, dict], seed: int 
         r.significant = {key: bool(p < LEVEL) for key, p in r.p_values.items()}
 
 
+def against_shipped(retrained: list[Row], shipped: list[Row], seed: int = 0) -> list[dict]:
+    """`reproduce --train`: each retrained row against the shipped policy's row on the same
+    episodes. A row differs from the shipped figure only where a paired test says so (p <
+    LEVEL: McNemar's exact test on success, a sign-flip test on touchdown error); else it agrees."""
+    by_key = {(r.method.key, r.scenario): r for r in shipped if r.outcomes is not None}
+    out = []
+    for r in retrained:
+        base = by_key.get((r.method.key, r.scenario))
+        if r.outcomes is None or base is None:
+            continue
+        p = paired_tests(r.outcomes, base.outcomes, seed)
+        differs = [name for key, name in (("success_ci95", "success"), ("precision_ci95", "precision"))
+                   if p[key] < LEVEL]
+        out.append({"scenario": r.scenario, "method": r.method.key, "label": r.method.label,
+                    "retrained_success": r.summary["success_rate"], "shipped_success": base.summary["success_rate"],
+                    "retrained_precision_cm": r.summary["precision_cm"],
+                    "shipped_precision_cm": base.summary["precision_cm"],
+                    "p_success": p["success_ci95"], "p_precision": p["precision_ci95"], "differs": differs})
+    return out
+
+
+AGREE_HEAD = ("scenario", "method", "retrained success %", "shipped success %", "McNemar p",
+              "retrained cm", "shipped cm", "sign-flip p", "verdict")
+
+
+def agreement_rows(agreement: list[dict]) -> list[list[str]]:
+    cm = lambda v: "–" if v is None else f"{v:.2f}"
+    p = lambda v: "–" if v != v else f"{v:.3g}"  # NaN: nothing to compare
+    return [[a["scenario"], a["label"], f"{a['retrained_success'] * 100:.1f}", f"{a['shipped_success'] * 100:.1f}",
+             p(a["p_success"]), cm(a["retrained_precision_cm"]), cm(a["shipped_precision_cm"]), p(a["p_precision"]),
+             "agrees" if not a["differs"] else "differs: " + ", ".join(a["differs"])] for a in agreement]
+
+
 # -- rendering ------------------------------------------------------------------------------
 def _pct(s: dict, key: str) -> str:
     lo, hi = s[key.replace("_rate", "_ci95")]
@@ -491,8 +527,10 @@ def versions() -> dict:
 
 
 def write_report(out: Path, rows: list[Row], images: list[tuple[str, Path]], command: str, episodes: int,
-                 seed: int, wall_s: float, engines: list[dict] | None = None) -> tuple[Path, Path]:
-    """index.md, index.html (images embedded, nothing fetched), results.json; atomically each."""
+                 seed: int, wall_s: float, engines: list[dict] | None = None,
+                 agreement: list[dict] | None = None) -> tuple[Path, Path]:
+    """index.md, index.html (images embedded, nothing fetched), results.json; atomically each.
+    `agreement` (`reproduce --train`): the retrained rows against the shipped ones."""
     out.mkdir(parents=True, exist_ok=True)
     info = versions()
     intro = (f"{episodes} episodes per row, evaluation seed {seed} (episodes never used in training), "
@@ -519,6 +557,16 @@ def write_report(out: Path, rows: list[Row], images: list[tuple[str, Path]], com
         md += ["## Two engines: fast simulator and PyBullet", "", text, "", _md_table(ENGINE_HEAD, body), ""]
         body_html.append("<h2>Two engines: fast simulator and PyBullet</h2>"
                          f"<p>{html.escape(text)}</p>" + _html_table(ENGINE_HEAD, body))
+    if agreement is not None:
+        same = sum(not a["differs"] for a in agreement)
+        text = (f"Every retrained policy against the shipped one on the same {episodes} episodes: a row "
+                f"differs only where a paired test says so (p < {LEVEL:g}; McNemar's exact test on episode "
+                f"success, a sign-flip permutation test on touchdown error). {same} of {len(agreement)} rows agree.")
+        body = agreement_rows(agreement)
+        md += ["## Retrained from nothing against the shipped policies", "", text, "",
+               _md_table(AGREE_HEAD, body), ""]
+        body_html.append("<h2>Retrained from nothing against the shipped policies</h2>"
+                         f"<p>{html.escape(text)}</p>" + _html_table(AGREE_HEAD, body))
     if images:
         md += ["## Figures", ""]
         body_html.append("<h2>Figures</h2>")
@@ -537,7 +585,7 @@ def write_report(out: Path, rows: list[Row], images: list[tuple[str, Path]], com
                          "policy": r.note, "summary": r.summary, "significant_vs_safeswarm": r.significant,
                          "p_values_vs_safeswarm": r.p_values,
                          "paper": PAPER.get((r.method.key, r.scenario))} for r in rows],
-               "engines": engines or []}
+               "engines": engines or [], "retrained_vs_shipped": agreement}
     for name, text in (("index.md", "\n".join(md) + "\n"), ("index.html", page),
                        ("results.json", json.dumps(json_safe(results), indent=2) + "\n")):
         write_text_atomic(out / name, text)
