@@ -140,3 +140,29 @@ def test_record_writes_a_recording_and_its_pictures(tmp_path):
     (out / "bad.npz").write_bytes(b"nope")
     with pytest.raises(SafeSwarmError, match="corrupt recording"):
         load_recording(out / "bad.npz")
+
+
+@pytest.mark.parametrize("field, path", [
+    ("max_speed: .inf", "max_speed"), ("time_limit: .inf", "time_limit"),
+    ("reward:\n  gamma: .nan", "reward.gamma"), ("pads:\n  positions: [[.nan, 0.0]]", "pads.positions[0][0]"),
+    ("drones:\n  start_distance: [1.0, .inf]", "drones.start_distance[1]"),
+])
+def test_a_number_that_is_not_finite_is_refused_by_its_path(tmp_path, capsys, field, path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(field + "\n")
+    assert main(["scenario", "check", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{path}: must be a finite number" in err, err
+
+
+@pytest.mark.parametrize("argv", [
+    ["eval", "--seed", "-1"], ["eval", "--seed", str(2**70)], ["record", "--seed", "x"],
+    ["train", "--seed", "-5"], ["sweep", "--out", "s", "--seeds", "0", "-1"], ["eval", "--episodes", "0"],
+])
+def test_a_bad_argument_is_one_line_and_exit_2(tmp_path, capsys, monkeypatch, argv):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.count("\n") == 1 and "argument --" in err, err
+    assert list(tmp_path.iterdir()) == []  # nothing written

@@ -39,6 +39,28 @@ def _devices_for(cores: int, worlds: int) -> int:
     return max(d for d in range(1, max(cores, 1) + 1) if worlds % d == 0)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with bad input as one line naming the problem, exit status 2 (not the usage)."""
+
+    def error(self, message: str):
+        sys.stderr.write(f"{self.prog}: {message} (see {self.prog} --help)\n")
+        raise SystemExit(2)
+
+
+SEED_MAX = 2**31 - 1
+"""The largest seed: JAX's and numpy's generators take it (and it fits JAX's default int32)."""
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not 0 <= value <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"must be in 0..{SEED_MAX}, got {value}")
+    return value
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -492,7 +514,7 @@ def cmd_scenario(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="safeswarm",
         description="Safe decentralised landing of Crazyflie swarms among crowds (SafeSwarm).")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -505,7 +527,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default: pretrained:static, SafeSwarm's shipped policy)")
     ev.add_argument("--scenario", **SCENARIO_ARG)
     ev.add_argument("--episodes", type=_positive_int, default=1000, help="episodes (default: 1000)")
-    ev.add_argument("--seed", type=int, default=0, help="evaluation seed (default: 0)")
+    ev.add_argument("--seed", type=_seed, default=0, help="evaluation seed (default: 0)")
     ev.add_argument("--batch", type=_positive_int, default=1000, help="episodes run at once (default: 1000)")
     ev.add_argument("--devices", type=_positive_int, default=1,
                     help="jax: XLA host devices sharing each batch (2 uses both cores of a 2-core CPU; default: 1)")
@@ -540,7 +562,7 @@ def build_parser() -> argparse.ArgumentParser:
                      "resume), and fly those instead")
     rp2.add_argument("--train-updates", type=_positive_int, help="with --train: cap every training run at this "
                      "many updates (a smoke run of the pipeline; its policies are undertrained)")
-    rp2.add_argument("--seed", type=int, default=0, help="evaluation seed (default: 0)")
+    rp2.add_argument("--seed", type=_seed, default=0, help="evaluation seed (default: 0)")
     rp2.add_argument("--batch", type=_positive_int, default=1000, help="episodes run at once (default: 1000)")
     rp2.add_argument("--jobs", type=_positive_int, default=2,
                      help="worker processes sharing the suite's rows, PyBullet runs and recordings (default: 2, "
@@ -565,7 +587,7 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--scenario", **SCENARIO_ARG)
     rc.add_argument("--safety", **SAFETY_ARG)
     rc.add_argument("--episodes", type=_positive_int, default=1, help="(default: 1)")
-    rc.add_argument("--seed", type=int, default=0)
+    rc.add_argument("--seed", type=_seed, default=0)
     rc.add_argument("--out", default="recording", help="folder (default: recording/)")
     rc.add_argument("--no-animation", action="store_true", help="only the 3D plot")
     rc.add_argument("--backend", choices=["jax", "pybullet"], default="jax", help="simulator (default: jax)")
@@ -587,7 +609,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="change one scenario field for this run, by its path in `safeswarm scenario show` "
                          "(e.g. reward.precision_scale=0.02; repeatable); the run's config.json records the result")
-    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--seed", type=_seed, default=0)
     tr.add_argument("--out", help="run folder (default: runs/SCENARIO-ALGO-SAFETY-sSEED)")
     tr.add_argument("--worlds", type=_positive_int, help="environments at once (default: 1024)")
     tr.add_argument("--rollout", type=_positive_int, help="steps per world per update (default: 16)")
@@ -629,7 +651,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--scenario", nargs="+", default=["static"], help="built-in names or YAML files (default: static)")
     sw.add_argument("--algo", nargs="+", choices=["mappo", "ippo", "marlander", "ppo", "td3"], default=["mappo"],
                     help="(default: mappo)")
-    sw.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="(default: 0 1 2)")
+    sw.add_argument("--seeds", type=_seed, nargs="+", default=[0, 1, 2], help="(default: 0 1 2)")
     sw.add_argument("--vary", action="append", default=[], metavar="NAME=V1,V2",
                     help="one axis of the grid: a train option (" + ", ".join(SWEEP_OPTIONS) + ") or a scenario "
                          "field by its path (as --set), with its values (repeatable)")
@@ -693,7 +715,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      "over 5 updates, reaches --target; prints the wall time, updates and "
                                      "agent-steps of each run.")
     bl.add_argument("--scenario", nargs="+", default=["static"], help="built-in names or YAML files (default: static)")
-    bl.add_argument("--seeds", type=int, nargs="+", default=[0], help="(default: 0)")
+    bl.add_argument("--seeds", type=_seed, nargs="+", default=[0], help="(default: 0)")
     bl.add_argument("--target", type=float, default=0.95, help="training success rate (default: 0.95)")
     bl.add_argument("--max-updates", type=_positive_int, default=2000, help="give up after this many (default: 2000)")
     bl.add_argument("--devices", type=_positive_int, help="XLA host devices (default: every core, as train)")
