@@ -166,3 +166,15 @@ def test_a_bad_argument_is_one_line_and_exit_2(tmp_path, capsys, monkeypatch, ar
     err = capsys.readouterr().err
     assert stop.value.code == 2 and err.count("\n") == 1 and "argument --" in err, err
     assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+@pytest.mark.parametrize("target", ["folder", "missing/x.json", "/proc/x.json"])
+def test_json_that_cannot_be_written_is_refused_before_any_work(tmp_path, capsys, target):
+    (tmp_path / "folder").mkdir()
+    path = target if target.startswith("/") else str(tmp_path / target)
+    before = sorted(tmp_path.rglob("*"))
+    # bench filter would run for many seconds before writing: refused first, in one line.
+    assert main(["bench", "filter", "--json", path]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("\n") == 1 and f"--json {path}" in err, err
+    assert sorted(tmp_path.rglob("*")) == before  # no stray temporary file

@@ -336,8 +336,6 @@ def cmd_bench_learn(args: argparse.Namespace) -> int:
     scenarios = [load(name) for name in args.scenario]
     for sc in scenarios:
         check_feasible(sc)
-    if args.json:
-        _check_writable(args.json)
     cfg = TrainConfig(devices=args.devices, updates=args.max_updates).validate()
     print(f"wall time from nothing to {args.target:.0%} training success on the scenario itself (mean of 5 "
           f"updates), the default curriculum, {cfg.devices} device(s), at most {cfg.updates} updates", flush=True)
@@ -356,11 +354,21 @@ def cmd_bench_learn(args: argparse.Namespace) -> int:
 
 def _check_writable(path: str) -> None:
     """Refuse an output file that cannot be written before any work is done."""
+    import os
+    import tempfile
+
     target = Path(path)
     if target.is_dir():
         raise SafeSwarmError(f"--json {path}: is a folder")
     if not target.parent.is_dir():
         raise SafeSwarmError(f"--json {path}: folder {target.parent} does not exist")
+    if target.exists() and not os.access(target, os.W_OK):
+        raise SafeSwarmError(f"--json {path}: not writable")
+    try:  # the atomic write's temporary file goes beside the target: try making one there
+        with tempfile.NamedTemporaryFile(dir=target.parent, prefix=f".{target.name}.probe-"):
+            pass
+    except OSError as e:
+        raise SafeSwarmError(f"--json {path}: cannot write in {target.parent} ({e.strerror})") from None
 
 
 def _train_setup(args: argparse.Namespace):
@@ -797,6 +805,8 @@ def main(argv: list[str] | None = None) -> int:
         devices = args.devices = _devices_for(usable_cores(), getattr(args, "worlds", None) or 1024)
     configure_jax(host_devices=max(devices) if isinstance(devices, list) else devices)
     try:
+        if getattr(args, "json", None):  # every command's --json, checked before any work
+            _check_writable(args.json)
         return args.func(args)
     except SafeSwarmError as err:
         print(f"safeswarm: error: {err}", file=sys.stderr)
