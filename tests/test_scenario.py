@@ -178,3 +178,33 @@ def test_json_that_cannot_be_written_is_refused_before_any_work(tmp_path, capsys
     out, err = capsys.readouterr()
     assert out == "" and err.count("\n") == 1 and f"--json {path}" in err, err
     assert sorted(tmp_path.rglob("*")) == before  # no stray temporary file
+
+
+@pytest.mark.parametrize("case", ["a list", "a string speed", "NaN arrays"])
+def test_a_malformed_policy_is_refused_in_one_line(tmp_path, capsys, case):
+    import json
+    import shutil
+
+    import jax
+
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.policies.learned import read_policy
+    from safeswarm.policies.pretrained import policy_folder
+    from safeswarm.train import checkpoint
+
+    folder = tmp_path / "policy"
+    shutil.copytree(policy_folder("pretrained:single"), folder)
+    meta = json.loads((folder / "policy.json").read_text())
+    if case == "a list":
+        (folder / "policy.json").write_text("[1, 2]")
+    elif case == "a string speed":
+        (folder / "policy.json").write_text(json.dumps({**meta, "max_speed": "fast"}))
+    else:  # well-formed files, fingerprint and all, of a run that diverged
+        tree = jax.tree_util.tree_map(lambda x: x * np.nan, read_policy(folder, LandingEnv(load("single"), 1))[0])
+        checkpoint.save(folder, "policy", tree, {k: v for k, v in meta.items()
+                                                 if k not in ("format", "arrays", "fingerprint")})
+    assert main(["eval", "--policy", str(folder), "--scenario", "single", "--episodes", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    expected = {"a list": "a JSON object is expected", "a string speed": "max_speed: expected a finite number",
+                "NaN arrays": "NaN or infinite"}[case]
+    assert err.count("\n") == 1 and expected in err, err

@@ -42,6 +42,7 @@ def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
     if not folder.is_dir():
         raise SafeSwarmError(f"--policy {folder}: no such run folder (or name a built-in: apf, random, hover)")
     meta = checkpoint.read_meta(folder, "policy")
+    _check_meta(folder, meta)
     if meta.get("obs_size") != env.obs_size:
         raise SafeSwarmError(f"--policy {folder}: trained on observations of size {meta.get('obs_size')} "
                              f"(k_obstacles {meta.get('k_obstacles')}, k_drones {meta.get('k_drones')}); "
@@ -58,7 +59,28 @@ def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
         "actor": LearnedActor.of(meta).network().init(jax.random.key(0), jnp.zeros((1, actor_input_size(env.obs_size)))),
         "obs_stats": RunningStats.create(env.obs_size)})
     tree, _ = checkpoint.load(folder, "policy", like)
+    if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(tree)):
+        raise SafeSwarmError(f"--policy {folder}: its arrays hold NaN or infinite values (a diverged run?)")
     return tree, meta
+
+
+def _check_meta(folder: Path, meta: dict) -> None:
+    """The fields a policy's actor is built from, of the types it needs."""
+    import math
+
+    def bad(field: str, wanted: str):
+        raise SafeSwarmError(f"--policy {folder}: policy.json {field}: expected {wanted}, got {meta.get(field)!r}")
+
+    hidden = meta.get("hidden")
+    if not (isinstance(hidden, list) and hidden and all(type(h) is int and h > 0 for h in hidden)):
+        bad("hidden", "a list of positive whole numbers")
+    speed = meta.get("max_speed")
+    if type(speed) not in (int, float) or not math.isfinite(speed) or speed <= 0:
+        bad("max_speed", "a finite number > 0")
+    if type(meta.get("barriernet")) is not bool:
+        bad("barriernet", "true or false")
+    if type(meta.get("obs_size")) is not int:
+        bad("obs_size", "a whole number")
 
 
 @dataclass(frozen=True)

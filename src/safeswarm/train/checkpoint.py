@@ -78,6 +78,9 @@ def read_meta(folder: Path, name: str) -> dict:
         raise SafeSwarmError(f"{path}: no such checkpoint") from None
     except (OSError, ValueError) as e:
         raise SafeSwarmError(f"{path}: not a readable checkpoint description ({e})") from None
+    if not isinstance(meta, dict):
+        raise SafeSwarmError(f"{path}: not a checkpoint description (a JSON object is expected, "
+                             f"got a {type(meta).__name__})")
     if meta.get("format") != FORMAT:
         raise SafeSwarmError(f"{path}: not a SafeSwarm checkpoint (format {meta.get('format')!r})")
     return meta
