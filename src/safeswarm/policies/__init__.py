@@ -101,7 +101,11 @@ def as_flown(sc, name: str):
     folder = policy_folder(name)
     if not (folder / "policy.json").is_file():
         return sc  # `resolve` names what is wrong with it
-    limit = float(read_meta(folder, "policy").get("max_speed", sc.max_speed))
+    from safeswarm.policies.learned import check_meta
+
+    meta = read_meta(folder, "policy")
+    check_meta(folder, meta)
+    limit = float(meta["max_speed"])
     return sc if limit == sc.max_speed else replace(sc, max_speed=limit).validate()
 
 

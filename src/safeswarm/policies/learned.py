@@ -42,7 +42,7 @@ def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
     if not folder.is_dir():
         raise SafeSwarmError(f"--policy {folder}: no such run folder (or name a built-in: apf, random, hover)")
     meta = checkpoint.read_meta(folder, "policy")
-    _check_meta(folder, meta)
+    check_meta(folder, meta)
     if meta.get("obs_size") != env.obs_size:
         raise SafeSwarmError(f"--policy {folder}: trained on observations of size {meta.get('obs_size')} "
                              f"(k_obstacles {meta.get('k_obstacles')}, k_drones {meta.get('k_drones')}); "
@@ -64,7 +64,7 @@ def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
     return tree, meta
 
 
-def _check_meta(folder: Path, meta: dict) -> None:
+def check_meta(folder: Path, meta: dict) -> None:
     """The fields a policy's actor is built from, of the types it needs."""
     import math
 
