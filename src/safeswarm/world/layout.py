@@ -12,6 +12,8 @@ often.
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -217,9 +219,35 @@ def sample_layouts(keys: Array, sc: Scenario, tries: int = TRIES) -> Layout:
     return layout
 
 
+PACKING = math.pi / (2 * math.sqrt(3))
+"""The densest packing of equal discs in the plane (hexagonal): no layout covers more."""
+
+
+def check_room(sc: Scenario) -> None:
+    """Refuse at once a scenario whose sampled pads, obstacles and pedestrians cannot fit the
+    arena on area alone: each needs a disc of its own (a pad its whole path plus half its
+    separation, an obstacle its smallest size plus half its clearance, a pedestrian its body),
+    and discs cover at most PACKING of a plane. Bounded work, where sampling such a layout
+    would first compile a program growing with the square of the count."""
+    w, h = sc.arena.size
+    pads = 0 if sc.pads.positions else sc.n_drones * math.pi * (sc.pads.sweep_radius + sc.pads.min_separation / 2) ** 2
+    o = sc.obstacles
+    rho = min(o.radius[0], o.half_size[0])
+    obstacles = (o.cylinders + o.boxes) * math.pi * (rho + o.clearance / 2) ** 2
+    people = sc.pedestrians.count * math.pi * sc.pedestrians.radius ** 2
+    need = pads + obstacles + people
+    if need > PACKING * w * h:
+        raise SafeSwarmError(
+            f"scenario {sc.name!r}: arena too small for what it holds: {sc.n_drones} pads, {o.cylinders + o.boxes} "
+            f"obstacles and {sc.pedestrians.count} pedestrians need at least {need:.1f} m^2 of the "
+            f"{w:g} x {h:g} m arena's {w * h:.1f} m^2 (at most {PACKING:.0%} of it can be covered); "
+            "enlarge arena.size or place fewer things")
+
+
 def check_feasible(sc: Scenario, samples: int = 128, required: float = 0.95) -> float:
     """Fraction of `samples` random layouts that place everything (redraws included); refuse a
-    scenario below `required`."""
+    scenario below `required`, or at once one that cannot fit on area alone (`check_room`)."""
+    check_room(sc)
     keys = jax.random.split(jax.random.key(12345), samples)
     ok = np.asarray(jax.jit(lambda k: sample_layouts(k, sc).ok)(keys))
     rate = float(ok.mean())
