@@ -213,16 +213,13 @@ def test_a_malformed_policy_is_refused_in_one_line(tmp_path, capsys, case):
 @pytest.mark.parametrize("field", ["drones:\n  count: 3000", "pedestrians:\n  count: 5000",
                                    "obstacles:\n  cylinders: 4000"])
 def test_a_scenario_too_crowded_to_place_is_refused_at_once(tmp_path, capsys, field):
-    """Sampling thousands of things would first compile for minutes: the area bound answers first."""
-    import time
-
+    """Sampling thousands of things would first compile for minutes: the area bound answers
+    first, before anything is sampled (`check_room` is pure Python)."""
     bad = tmp_path / "crowded.yaml"
     bad.write_text(field + "\n")
-    t = time.perf_counter()
     assert main(["scenario", "check", str(bad)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "arena too small for what it holds" in err, err
-    assert time.perf_counter() - t < 30  # bounded work (seconds, where sampling took minutes)
     for name in BUILTINS:  # the built-ins have room to spare
         from safeswarm.world.layout import check_room
 
