@@ -224,3 +224,16 @@ def test_a_scenario_too_crowded_to_place_is_refused_at_once(tmp_path, capsys, fi
         from safeswarm.world.layout import check_room
 
         check_room(load(name))
+
+
+@pytest.mark.parametrize("content, expected", [
+    (b"max_speed: 1\nmax_speed: 2\n", "key 'max_speed' given twice"),
+    (b"\xff\xfe not text", "not UTF-8 text"),
+    (b"a: " + b"[" * 5000 + b"]" * 5000 + b"\n", "nested too deeply"),
+])
+def test_a_scenario_file_that_is_not_what_it_seems_is_one_line(tmp_path, capsys, content, expected):
+    bad = tmp_path / "bad.yaml"
+    bad.write_bytes(content)
+    assert main(["scenario", "check", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and expected in err, err

@@ -81,16 +81,39 @@ def to_dict(obj: Any) -> dict:
     return plain(obj)
 
 
+class _StrictLoader(yaml.SafeLoader):
+    """PyYAML's safe loader that refuses a key given twice in one mapping (PyYAML keeps the
+    last silently: a file would not mean what it says)."""
+
+
+def _mapping(loader: _StrictLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    seen = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(None, None, f"key {key!r} given twice", key_node.start_mark)
+        seen.add(key)
+    return loader.construct_mapping(node, deep=deep)
+
+
+_StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _mapping)
+
+
 def read_yaml(path: Path, label: str) -> Any:
     """The YAML document in `path`, or one line naming `label` and what is wrong with it."""
     if not path.is_file():
         raise SafeSwarmError(f"{label}: not found")
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.load(path.read_text(encoding="utf-8"), Loader=_StrictLoader)
+    except UnicodeDecodeError as err:
+        raise SafeSwarmError(f"{label}: not UTF-8 text (byte {err.start})") from None
+    except RecursionError:
+        raise SafeSwarmError(f"{label}: nested too deeply to be a scenario") from None
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise SafeSwarmError(f"{label}: malformed YAML{where}") from None
+        what = f": {err.problem}" if getattr(err, "problem", None) and "twice" in str(err.problem) else ""
+        raise SafeSwarmError(f"{label}: malformed YAML{where}{what}") from None
     if data is None:
         raise SafeSwarmError(f"{label}: empty")
     return data
