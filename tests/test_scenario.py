@@ -237,3 +237,11 @@ def test_a_scenario_file_that_is_not_what_it_seems_is_one_line(tmp_path, capsys,
     assert main(["scenario", "check", str(bad)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and expected in err, err
+
+
+def test_more_devices_than_cores_is_refused(capsys):
+    from safeswarm.runtime import usable_cores
+
+    assert main(["eval", "--devices", str(usable_cores() + 1), "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--devices" in err and "core(s)" in err, err

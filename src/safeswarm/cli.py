@@ -803,7 +803,14 @@ def main(argv: list[str] | None = None) -> int:
         from safeswarm.runtime import usable_cores
 
         devices = args.devices = _devices_for(usable_cores(), getattr(args, "worlds", None) or 1024)
-    configure_jax(host_devices=max(devices) if isinstance(devices, list) else devices)
+    most = max(devices) if isinstance(devices, list) else devices
+    from safeswarm.runtime import usable_cores
+
+    if most is not None and most > usable_cores():
+        print(f"safeswarm: error: --devices {most}: this machine gives this process {usable_cores()} core(s); "
+              "a host device per core is the most that helps", file=sys.stderr)
+        return 2
+    configure_jax(host_devices=most)
     try:
         if getattr(args, "json", None):  # every command's --json, checked before any work
             _check_writable(args.json)
