@@ -158,6 +158,9 @@ def test_a_number_that_is_not_finite_is_refused_by_its_path(tmp_path, capsys, fi
 @pytest.mark.parametrize("argv", [
     ["eval", "--seed", "-1"], ["eval", "--seed", str(2**70)], ["record", "--seed", "x"],
     ["train", "--seed", "-5"], ["sweep", "--out", "s", "--seeds", "0", "-1"], ["eval", "--episodes", "0"],
+    ["bench", "env", "--seconds", "nan"], ["bench", "train", "--seconds", "inf"], ["bench", "filter", "--seconds", "-1"],
+    ["bench", "learn", "--target", "nan"], ["deploy", "--swarm", "x.yaml", "--sim", "--duration", "-5"],
+    ["deploy", "--swarm", "x.yaml", "--sim", "--duration", "nan"], ["train", "--lr", "inf"],
 ])
 def test_a_bad_argument_is_one_line_and_exit_2(tmp_path, capsys, monkeypatch, argv):
     monkeypatch.chdir(tmp_path)

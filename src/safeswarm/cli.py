@@ -61,6 +61,20 @@ def _seed(text: str) -> int:
     return value
 
 
+def _positive_number(text: str) -> float:
+    """A finite number > 0 (a time window, a learning rate, a duration): NaN, inf and negatives
+    are refused here, before they can hang a loop or fly a drone forever."""
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -631,7 +645,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="updates of the last stage without a better training success or touchdown error before "
                          "the learning rate drops to a third (three times), then the run ends; 0: the whole budget "
                          "(default: 40)")
-    tr.add_argument("--lr", type=float, help="learning rate (default: 1e-3)")
+    tr.add_argument("--lr", type=_positive_number, help="learning rate (default: 1e-3)")
     tr.add_argument("--action-frame", choices=["pad", "world"],
                     help="pad: the policy's velocity is relative to its pad's, so it keeps up with moving pads; "
                          "world: the velocity itself; the same on static pads (default: pad)")
@@ -689,7 +703,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--scenario", **SCENARIO_ARG)
     be.add_argument("--worlds", type=_positive_int, nargs="+", default=[1, 256, 1024, 4096])
     be.add_argument("--drones", type=_positive_int, nargs="+", default=[4, 16])
-    be.add_argument("--seconds", type=float, default=3.0, help="timing window per measurement")
+    be.add_argument("--seconds", type=_positive_number, default=3.0, help="timing window per measurement")
     be.add_argument("--json", help="also write the figures to this JSON file")
     be.set_defaults(func=cmd_bench_env)
     bf = bsub.add_parser("filter", help="safety-filter QP throughput and its cost in the environment",
@@ -698,7 +712,7 @@ def build_parser() -> argparse.ArgumentParser:
     bf.add_argument("--scenario", **SCENARIO_ARG)
     bf.add_argument("--batch", type=_positive_int, default=4096, help="QPs solved at once (default: 4096)")
     bf.add_argument("--worlds", type=_positive_int, default=1024, help="worlds for the step timing (default: 1024)")
-    bf.add_argument("--seconds", type=float, default=5.0, help="timing window per measurement")
+    bf.add_argument("--seconds", type=_positive_number, default=5.0, help="timing window per measurement")
     bf.add_argument("--json", help="also write the figures to this JSON file")
     bf.set_defaults(func=cmd_bench_filter)
 
@@ -724,7 +738,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      "agent-steps of each run.")
     bl.add_argument("--scenario", nargs="+", default=["static"], help="built-in names or YAML files (default: static)")
     bl.add_argument("--seeds", type=_seed, nargs="+", default=[0], help="(default: 0)")
-    bl.add_argument("--target", type=float, default=0.95, help="training success rate (default: 0.95)")
+    bl.add_argument("--target", type=_positive_number, default=0.95, help="training success rate (default: 0.95)")
     bl.add_argument("--max-updates", type=_positive_int, default=2000, help="give up after this many (default: 2000)")
     bl.add_argument("--devices", type=_positive_int, help="XLA host devices (default: every core, as train)")
     bl.add_argument("--safety", **SAFETY_ARG)
@@ -741,7 +755,7 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--worlds", type=_positive_int, default=1024, help="(default: 1024)")
     bt.add_argument("--devices", type=_positive_int, nargs="+", default=[1, 2],
                     help="device counts to time (default: 1 2)")
-    bt.add_argument("--seconds", type=float, default=20.0,
+    bt.add_argument("--seconds", type=_positive_number, default=20.0,
                     help="timing window per configuration (critic x device count), split over the rounds")
     bt.add_argument("--rounds", type=_positive_int, default=3,
                     help="rounds of timing windows, every configuration in turn in each: the machine's "
@@ -756,7 +770,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="start the actor from this policy (pretrained:NAME or a run folder): a trained "
                          "policy's flights make the filter and the resets work as in a real run, which a "
                          "fresh policy's hovering does not")
-    bt.add_argument("--target", type=float, help="also train until this training success rate")
+    bt.add_argument("--target", type=_positive_number, help="also train until this training success rate")
     bt.add_argument("--max-updates", type=_positive_int, default=1500, help="give up after (default: 1500)")
     bt.add_argument("--quiet", action="store_true", help="no progress bar")
     bt.add_argument("--json", help="also write the figures to this JSON file")
@@ -775,7 +789,7 @@ def build_parser() -> argparse.ArgumentParser:
     dp.add_argument("--sim-link", choices=("direct", "crtp"), default="direct",
                     help="rehearsal: talk to the simulated drones directly, or through the real cflib stack over "
                          "udp:// to one simulated Crazyflie (CRTP peer) per drone (default: direct)")
-    dp.add_argument("--duration", type=float, default=60.0, help="s of policy flight before every drone lands (default 60)")
+    dp.add_argument("--duration", type=_positive_number, default=60.0, help="s of policy flight before every drone lands (default 60)")
     dp.add_argument("--out", default="flight", help="flight log folder (default: flight/)")
     dp.set_defaults(func=cmd_deploy)
 
