@@ -69,6 +69,13 @@ def _cli(*args):
     (lambda t: t.replace("system: mock", "system: motion"), "mocap.system"),
     (lambda t: t.replace("pad: pad1", "pad: pad1, pad_pose: [1, 1]"), "one of them"),
     (lambda t: t.replace("low: [-3.0, -3.0, 0.0]", "low: [3.0, -3.0, 0.0]"), "geofence"),
+    # A malformed value never turns an interlock off, nor takes the drones up to die there.
+    (lambda t: t.replace("max_speed: 0.5", "max_speed: 0.5\ninterlocks: {low_battery_v: .nan}"),
+     "interlocks.low_battery_v: must be a finite number"),
+    (lambda t: t.replace("max_speed: 0.5", "max_speed: 0.5\ntakeoff_s: .nan"), "takeoff_s: must be a finite number"),
+    (lambda t: t.replace("max_speed: 0.5", "max_speed: 0.5\ntakeoff_s: -1"), "takeoff_s: must be > 0"),
+    (lambda t: t.replace("{system: mock, timeout_s: 2}", "{system: mock, timeout_s: .nan}"), "mocap.timeout_s"),
+    (lambda t: FOUR.replace("pad: pad2", "pad: pad1"), "drones[1]: its pad is drones[0]'s"),
 ])
 def test_bad_swarm_files_are_refused_with_the_field(tmp_path, edit, needle):
     with pytest.raises(SafeSwarmError, match=None) as e:

@@ -96,8 +96,9 @@ class SwarmFile:
     obstacles: tuple[ObstacleSpec, ...] = ()
 
     def validate(self) -> "SwarmFile":
-        from safeswarm.scenario.spec import DRONE_MODELS
+        from safeswarm.scenario.spec import DRONE_MODELS, finite_everywhere
 
+        finite_everywhere(self, "")  # a NaN threshold would silently turn its interlock off
         if not self.drones:
             raise SafeSwarmError("drones: the swarm file names no drones")
         if self.mocap.system not in MOCAP_SYSTEMS:
@@ -142,9 +143,18 @@ class SwarmFile:
             raise SafeSwarmError(f"max_speed: must be in (0, 3] m/s (got {self.max_speed})")
         if not lo[2] < self.takeoff_height < hi[2]:
             raise SafeSwarmError("takeoff_height: must lie inside the geofence")
-        for f in ("stale_mocap_s", "disagreement_m", "overrun_s", "link_timeout_s", "landing_height"):
+        for f in ("stale_mocap_s", "disagreement_m", "overrun_s", "link_timeout_s", "landing_height", "low_battery_v"):
             if not getattr(self.interlocks, f) > 0:
                 raise SafeSwarmError(f"interlocks.{f}: must be > 0")
+        for f in ("takeoff_s",):
+            if not getattr(self, f) > 0:
+                raise SafeSwarmError(f"{f}: must be > 0 (got {getattr(self, f)})")
+        if not self.mocap.timeout_s > 0:
+            raise SafeSwarmError(f"mocap.timeout_s: must be > 0 (got {self.mocap.timeout_s})")
+        pads = [d.pad or tuple(d.pad_pose) for d in self.drones]
+        for i, p in enumerate(pads):
+            if p in pads[:i]:
+                raise SafeSwarmError(f"drones[{i}]: its pad is drones[{pads.index(p)}]'s too (one drone a pad)")
         return self
 
     def scenario_for(self, base):
@@ -156,6 +166,8 @@ class SwarmFile:
         if base.n_drones != n:
             raise SafeSwarmError(f"drones: the swarm has {n} drones, scenario {base.name} {base.n_drones} "
                                  f"(the policy's critic and observation layout were made for that count)")
+        if base.physics_hz % self.policy_hz:
+            raise SafeSwarmError(f"policy_hz: {self.policy_hz} does not divide the physics rate ({base.physics_hz} Hz)")
         if self.max_speed > base.max_speed:
             raise SafeSwarmError(f"max_speed: {self.max_speed} m/s is above the policy's ({base.max_speed})")
         cyl = tuple((o.pose[0], o.pose[1], o.radius, o.height) for o in self.obstacles if o.kind == "cylinder" and o.pose)

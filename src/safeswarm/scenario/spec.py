@@ -33,7 +33,7 @@ def _non_negative(path: str, value: float) -> None:
         _fail(path, f"must be >= 0 (got {value})")
 
 
-def _finite_everywhere(value, path: str) -> None:
+def finite_everywhere(value, path: str) -> None:
     """Every number in a scenario is finite: an infinite speed limit or a NaN reward weight is
     refused by its field's path, before any range check can be fooled by it (NaN compares false
     with everything) or a backend meets it."""
@@ -47,10 +47,10 @@ def _finite_everywhere(value, path: str) -> None:
             _fail(path, f"must be a finite number (got {value})")
     elif dataclasses.is_dataclass(value):
         for f in dataclasses.fields(value):
-            _finite_everywhere(getattr(value, f.name), f"{path}.{f.name}" if path else f.name)
+            finite_everywhere(getattr(value, f.name), f"{path}.{f.name}" if path else f.name)
     elif isinstance(value, (tuple, list)):
         for i, v in enumerate(value):
-            _finite_everywhere(v, f"{path}[{i}]")
+            finite_everywhere(v, f"{path}[{i}]")
 
 
 def _range(path: str, value: Range, positive: bool = False) -> None:
@@ -344,7 +344,7 @@ class Scenario:
     """Bound on each component of the commanded velocity."""
 
     def validate(self) -> Scenario:
-        _finite_everywhere(self, "")
+        finite_everywhere(self, "")
         self.arena.validate("arena")
         self.drones.validate("drones")
         self.pads.validate("pads", self.drones.count)
