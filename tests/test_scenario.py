@@ -248,3 +248,15 @@ def test_more_devices_than_cores_is_refused(capsys):
     assert main(["eval", "--devices", str(usable_cores() + 1), "--episodes", "1"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--devices" in err and "core(s)" in err, err
+
+
+def test_a_refused_command_leaves_no_output_folder_and_an_unwritable_one_is_named(tmp_path, capsys):
+    rec, flight = tmp_path / "rec", tmp_path / "flight"
+    assert main(["record", "--policy", "nonsense", "--scenario", "single", "--out", str(rec)]) == 2
+    assert main(["deploy", "--swarm", str(tmp_path / "missing.yaml"), "--sim", "--out", str(flight)]) == 2
+    assert not rec.exists() and not flight.exists()
+    capsys.readouterr()
+    for argv in (["record", "--scenario", "single", "--out", "/proc/x"], ["reproduce", "--quick", "--out", "/proc/x"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "--out /proc/x: cannot write there" in err, err

@@ -25,12 +25,27 @@ SCENARIO_ARG = dict(default="static", help="built-in name or YAML file (default:
 SAFETY_ARG = dict(choices=["cbf", "none"], default="cbf", help="(default: cbf)")
 
 
-def _out_folder(path: str) -> Path:
-    """An output folder, made if missing; a file in its place is bad input, not a traceback."""
+def _out_folder(path: str, make: bool = True) -> Path:
+    """An output folder, checked up front: not a file, and the nearest folder that exists on its
+    way accepts a file (probed with one, removed at once); made if missing unless `make` is
+    False (a command that may still refuse its input makes it only once it writes)."""
+    import tempfile
+
     out = Path(path)
     if out.exists() and not out.is_dir():
         raise SafeSwarmError(f"--out {path}: is a file, not a folder")
-    out.mkdir(parents=True, exist_ok=True)
+    there = out
+    while not there.exists():
+        there = there.parent
+    if not there.is_dir():
+        raise SafeSwarmError(f"--out {path}: {there} is a file, not a folder")
+    try:
+        with tempfile.NamedTemporaryFile(dir=there, prefix=".safeswarm-probe-"):
+            pass
+        if make:
+            out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise SafeSwarmError(f"--out {path}: cannot write there ({e.strerror})") from None
     return out
 
 
@@ -153,7 +168,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     sc = load(args.scenario)
     check_feasible(sc)
     sc, limit = _as_flown(sc, args.policy)
-    out = _out_folder(args.out)
+    out = _out_folder(args.out, make=False)  # made once the policy is accepted and flown
     meta = {"policy": args.policy, "safety": args.safety, "backend": args.backend}
     if args.backend == "pybullet":
         from safeswarm.pybullet.episodes import PybulletEpisodes, record_pybullet
@@ -166,6 +181,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     else:
         env = LandingEnv(sc, args.episodes, _safety(args.safety))
         rec = record(env, resolve(args.policy, env), args.episodes, args.seed, meta=meta)
+    out.mkdir(parents=True, exist_ok=True)
     save_recording(rec, out / "recording.npz")
     print(f"wrote {out / 'recording.npz'} ({args.episodes} episode(s), seed {args.seed}{limit})")
     for e in range(args.episodes):
@@ -366,23 +382,23 @@ def cmd_bench_learn(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_writable(path: str) -> None:
+def _check_writable(path: str, flag: str = "--json") -> None:
     """Refuse an output file that cannot be written before any work is done."""
     import os
     import tempfile
 
     target = Path(path)
     if target.is_dir():
-        raise SafeSwarmError(f"--json {path}: is a folder")
+        raise SafeSwarmError(f"{flag} {path}: is a folder")
     if not target.parent.is_dir():
-        raise SafeSwarmError(f"--json {path}: folder {target.parent} does not exist")
+        raise SafeSwarmError(f"{flag} {path}: folder {target.parent} does not exist")
     if target.exists() and not os.access(target, os.W_OK):
-        raise SafeSwarmError(f"--json {path}: not writable")
+        raise SafeSwarmError(f"{flag} {path}: not writable")
     try:  # the atomic write's temporary file goes beside the target: try making one there
         with tempfile.NamedTemporaryFile(dir=target.parent, prefix=f".{target.name}.probe-"):
             pass
     except OSError as e:
-        raise SafeSwarmError(f"--json {path}: cannot write in {target.parent} ({e.strerror})") from None
+        raise SafeSwarmError(f"{flag} {path}: cannot write in {target.parent} ({e.strerror})") from None
 
 
 def _train_setup(args: argparse.Namespace):
@@ -479,7 +495,7 @@ def cmd_deploy(args: argparse.Namespace) -> int:
 
     from safeswarm.deploy.run import deploy
 
-    out = _out_folder(args.out)
+    out = _out_folder(args.out, make=False)  # the flight log makes it: a refused flight leaves none
     folder, station, _ = deploy(args.swarm, args.policy, args.sim, args.duration, out, sim_link=args.sim_link)
     summary = json.loads((folder / "flight.json").read_text())
     how = f"simulated rehearsal, {'cflib over udp:// to simulated Crazyflies' if args.sim_link == 'crtp' else 'direct'}"
@@ -501,6 +517,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     run = Path(args.run)
     if not run.is_dir():
         raise SafeSwarmError(f"report {args.run}: no such run folder")
+    if args.out:
+        _check_writable(args.out, "--out")
     if (run / "flight.json").is_file():
         from safeswarm.report.flight import flight_figure
 
