@@ -103,6 +103,15 @@ def test_bad_input_is_one_line_exit_2_and_nothing_armed(tmp_path):
     assert code == 2 and len(lines) == 1 and "observations of size 99" in lines[0], lines
 
 
+def test_a_random_policy_and_a_crtp_link_to_real_drones_are_refused(tmp_path):
+    swarm = str(_file(tmp_path, ONE))
+    code, lines = _cli("deploy", "--swarm", swarm, "--policy", "random", "--sim", "--out", str(tmp_path / "f"))
+    assert code == 2 and len(lines) == 1 and "--policy random: not flown" in lines[0], lines
+    code, lines = _cli("deploy", "--swarm", swarm, "--sim-link", "crtp", "--out", str(tmp_path / "g"))
+    assert code == 2 and len(lines) == 1 and "only for a rehearsal" in lines[0], lines
+    assert not (tmp_path / "f").exists() and not (tmp_path / "g").exists()
+
+
 def test_mocap_that_never_answers_and_missing_bodies_stop_before_arming(tmp_path):
     from safeswarm.deploy.links import CallLog
     from safeswarm.deploy.run import prepare

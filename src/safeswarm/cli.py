@@ -495,6 +495,9 @@ def cmd_deploy(args: argparse.Namespace) -> int:
 
     from safeswarm.deploy.run import deploy
 
+    if args.sim_link != "direct" and not args.sim:
+        raise SafeSwarmError(f"--sim-link {args.sim_link}: only for a rehearsal (--sim); real drones are "
+                             "always reached through cflib")
     out = _out_folder(args.out, make=False)  # the flight log makes it: a refused flight leaves none
     folder, station, _ = deploy(args.swarm, args.policy, args.sim, args.duration, out, sim_link=args.sim_link)
     summary = json.loads((folder / "flight.json").read_text())

@@ -20,6 +20,9 @@ from safeswarm.errors import SafeSwarmError
 def _station_policy(name: str, env):
     from safeswarm.pybullet.episodes import engine_policy
 
+    if name == "random":
+        raise SafeSwarmError("--policy random: not flown by the ground station (uniform random velocities are a "
+                             "simulator baseline); use pretrained:NAME, a run folder, apf or hover")
     act = engine_policy(name, env)
     rng = np.random.default_rng(0)
     return lambda obs: act(rng, obs)
