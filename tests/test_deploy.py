@@ -56,9 +56,9 @@ def _file(tmp_path, text, name="lab.yaml") -> Path:
     return p
 
 
-def _cli(*args):
+def _cli(*args, cwd=None):
     code = "import sys; from safeswarm.cli import main; sys.exit(main(sys.argv[1:]))"
-    r = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=300)
+    r = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=300, cwd=cwd)
     return r.returncode, [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
 
 
@@ -98,9 +98,14 @@ def test_bad_input_is_one_line_exit_2_and_nothing_armed(tmp_path):
     meta = json.loads((other / "policy.json").read_text())
     meta["obs_size"] = 99
     (other / "policy.json").write_text(json.dumps(meta))
+    here = tmp_path / "here"
+    here.mkdir()
     code, lines = _cli("deploy", "--swarm", str(_file(tmp_path, ONE)), "--policy", str(other), "--sim",
-                       "--out", str(tmp_path / "f"))
+                       "--out", str(tmp_path / "f"), cwd=here)
     assert code == 2 and len(lines) == 1 and "observations of size 99" in lines[0], lines
+    # The simulator was built (the policy is checked against it): MuJoCo's warnings went to
+    # logging, not to a MUJOCO_LOG.TXT in the user's folder.
+    assert list(here.iterdir()) == []
 
 
 def test_a_random_policy_and_a_crtp_link_to_real_drones_are_refused(tmp_path):

@@ -46,6 +46,18 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+def _mujoco_warnings_to_logging() -> None:
+    """MuJoCo (under crazyflow's model building) writes its warnings to MUJOCO_LOG.TXT in the
+    working folder, a file in the user's folder on every command; they go to Python's logging
+    instead (logger `safeswarm.mujoco`, debug level: the known one is harmless)."""
+    import logging
+
+    import mujoco
+
+    log = logging.getLogger("safeswarm.mujoco")
+    mujoco.set_mju_user_warning(lambda message: log.debug("%s", message))
+
+
 def configure_jax(host_devices: int | None = None) -> None:
     """Enable the persistent compilation cache; optionally split the CPU into host devices."""
     if host_devices is not None and host_devices > 1:
@@ -61,6 +73,7 @@ def configure_jax(host_devices: int | None = None) -> None:
     # back-end is missing; that would corrupt machine-readable output, so it is swallowed.
     with contextlib.redirect_stdout(io.StringIO()):
         import crazyflow  # noqa: F401
+    _mujoco_warnings_to_logging()
     import jax
 
     path = cache_dir() / f"jax-{_machine_tag()}"
