@@ -137,7 +137,7 @@ def test_train_plan_retrains_each_shipped_policy_once_in_dependency_order(tmp_pa
             assert start in outs[: outs.index(step.out)]
     by_out = {s.out: list(s.argv) for s in steps}
     start = lambda argv: Path(argv[argv.index("--init-actor") + 1])
-    # `static`, `moving`, `crowd` and `ppo-cbf` were trained from nothing by the one default command.
+    # `static`, `moving`, `crowd`, `ppo-cbf` and `ppo` were trained from nothing by the one default command.
     def lineage(out):  # the run, the run it started from, and so on back to the first
         runs = [out]
         while "--init-actor" in by_out[runs[-1]]:
@@ -145,9 +145,9 @@ def test_train_plan_retrains_each_shipped_policy_once_in_dependency_order(tmp_pa
         return runs
 
     scenario = lambda out: by_out[out][by_out[out].index("--scenario") + 1]
-    for name in ("static", "moving", "crowd", "ppo-cbf"):
+    for name in ("static", "moving", "crowd", "ppo-cbf", "ppo"):
         assert lineage(folders[name]) == [folders[name]]
-        assert scenario(folders[name]) == {"ppo-cbf": "obstacles"}.get(name, name)
+        assert scenario(folders[name]) == {"ppo-cbf": "obstacles", "ppo": "obstacles"}.get(name, name)
     ppo = by_out[folders["ppo"]]
     assert ppo[ppo.index("--safety") + 1] == "none" and ppo[ppo.index("--algo") + 1] == "ppo"
     uncapped, _ = plan(["single"], tmp_path)
