@@ -185,3 +185,15 @@ def test_eval_command_writes_the_documented_json(tmp_path, capsys):
         assert key in data
     assert set(data["collisions"]) >= {"drone_drone", "drone_obstacle", "drone_pedestrian"}
     assert data["episodes"] == 16 and "episode success" in capsys.readouterr().out
+
+
+def test_the_python_api_example_runs():
+    """examples/api.py, as a user would run it: the environment stepped by hand, then evaluated."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    example = Path(__file__).parent.parent / "examples" / "api.py"
+    r = subprocess.run([sys.executable, str(example), "--episodes", "2"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "distance to pad" in r.stdout and "episode success" in r.stdout, r.stdout[-2000:]
