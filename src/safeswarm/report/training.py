@@ -30,9 +30,17 @@ def read_metrics(run: Path) -> list[dict]:
         if not line.strip():
             continue
         try:
-            rows.append(json.loads(line))
+            row = json.loads(line)
         except ValueError:
             raise SafeSwarmError(f"{path}:{n}: not a JSON line") from None
+        if not isinstance(row, dict):
+            raise SafeSwarmError(f"{path}:{n}: not a metrics line (a JSON object is expected)")
+        for key, value in row.items():
+            if key != "stage_name" and value is not None and (isinstance(value, bool)
+                                                               or not isinstance(value, (int, float))):
+                raise SafeSwarmError(f"{path}:{n}: {key} is {value!r}, not a number")
+        # null (older runs' "nothing landed") reads as NaN, as newer runs write it
+        rows.append({k: float("nan") if v is None else v for k, v in row.items()})
     if not rows:
         raise SafeSwarmError(f"{path}: empty: the run has not finished an update yet")
     return rows
