@@ -254,6 +254,7 @@ def test_a_refused_command_leaves_no_output_folder_and_an_unwritable_one_is_name
     rec, flight = tmp_path / "rec", tmp_path / "flight"
     assert main(["record", "--policy", "nonsense", "--scenario", "single", "--out", str(rec)]) == 2
     assert main(["deploy", "--swarm", str(tmp_path / "missing.yaml"), "--sim", "--out", str(flight)]) == 2
+    assert main(["record", "--episodes", str(10**12), "--scenario", "single", "--out", str(rec)]) == 2
     assert not rec.exists() and not flight.exists()
     capsys.readouterr()
     for argv in (["record", "--scenario", "single", "--out", "/proc/x"], ["reproduce", "--quick", "--out", "/proc/x"]):

@@ -157,6 +157,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+RECORD_MAX = 100
+"""`record` keeps every step of every episode in memory, flown at once, and draws each: a
+hundred is far more than anyone looks at, and 10**12 ran out of memory inside JAX."""
+
+
 def cmd_record(args: argparse.Namespace) -> int:
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.evaluation.record import record, save_recording
@@ -165,6 +170,9 @@ def cmd_record(args: argparse.Namespace) -> int:
     from safeswarm.scenario import load
     from safeswarm.world.layout import check_feasible
 
+    if args.episodes > RECORD_MAX:
+        raise SafeSwarmError(f"--episodes {args.episodes}: record keeps every step of every episode and draws "
+                             f"each; at most {RECORD_MAX} (eval flies any number)")
     sc = load(args.scenario)
     check_feasible(sc)
     sc, limit = _as_flown(sc, args.policy)
@@ -629,7 +637,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="pretrained:NAME, a run folder, apf, random or hover (default: pretrained:static)")
     rc.add_argument("--scenario", **SCENARIO_ARG)
     rc.add_argument("--safety", **SAFETY_ARG)
-    rc.add_argument("--episodes", type=_positive_int, default=1, help="(default: 1)")
+    rc.add_argument("--episodes", type=_positive_int, default=1,
+                    help=f"episodes, each kept step by step with its pictures (default: 1, at most {RECORD_MAX})")
     rc.add_argument("--seed", type=_seed, default=0)
     rc.add_argument("--out", default="recording", help="folder (default: recording/)")
     rc.add_argument("--no-animation", action="store_true", help="only the 3D plot")
