@@ -52,8 +52,10 @@ def _mujoco_warnings_to_logging() -> None:
     instead (logger `safeswarm.mujoco`, debug level: the known one is harmless)."""
     import logging
 
-    import mujoco
-
+    try:
+        import mujoco  # crazyflow's dependency, not ours: without it there is nothing to quiet
+    except ImportError:
+        return
     log = logging.getLogger("safeswarm.mujoco")
     mujoco.set_mju_user_warning(lambda message: log.debug("%s", message))
 
