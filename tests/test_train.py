@@ -283,3 +283,17 @@ def test_a_pad_frame_policy_flies_a_moving_pad_as_a_static_one_and_as_the_learne
     np.testing.assert_allclose(numpy_policy(tmp_path / "pad", env)(np.asarray(local[0]))[0], act(pad, local)[0], atol=1e-5)
     with pytest.raises(SafeSwarmError, match="action_frame"):
         replace(TINY, action_frame="body").validate()
+
+
+def test_the_time_limit_ends_the_episode_or_is_bootstrapped_as_asked(tmp_path):
+    """Episodes cut off by a short time limit inside the rollout: the same flights either way,
+    but the learner's targets at the cut differ (bootstrapped from the cut-off state's value, or
+    nothing after it), so the update does."""
+    sc = replace(load("single"), time_limit=0.2).validate()  # 5 policy steps; the rollout has 8
+    boot = train(sc, replace(TINY, updates=1), None, tmp_path / "boot", progress=False)[0]
+    end = train(sc, replace(TINY, updates=1, time_limit="end"), None, tmp_path / "end", progress=False)[0]
+    assert boot["reward"] == end["reward"] and boot["episodes"] == end["episodes"] > 0
+    assert boot["value_loss"] != end["value_loss"]
+    assert json.loads((tmp_path / "end" / "config.json").read_text())["train"]["time_limit"] == "end"
+    with pytest.raises(SafeSwarmError, match="time_limit"):
+        replace(TINY, time_limit="never").validate()

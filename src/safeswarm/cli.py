@@ -422,7 +422,7 @@ def _train_setup(args: argparse.Namespace):
     check_feasible(sc)
     cfg = TrainConfig(algo=args.algo, seed=args.seed)
     overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "epochs", "minibatches",
-                                               "action_frame", "checkpoint_every", "devices", "init_actor", "critic",
+                                               "action_frame", "checkpoint_every", "devices", "init_actor", "critic", "time_limit",
                                                "curriculum", "patience")
                  if getattr(args, k) is not None}
     if args.init_actor:
@@ -679,6 +679,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--action-frame", choices=["pad", "world"],
                     help="pad: the policy's velocity is relative to its pad's, so it keeps up with moving pads; "
                          "world: the velocity itself; the same on static pads (default: pad)")
+    tr.add_argument("--time-limit", choices=["bootstrap", "end"],
+                    help="mappo/ippo/marlander: the episode's time limit is a cut-off whose return goes on "
+                         "from the value of the state cut off (bootstrap), or the end of the episode (end, as "
+                         "rejax's learners have it) (default: bootstrap)")
     tr.add_argument("--critic", choices=["agent", "world"],
                     help="mappo/marlander: agent (the global state and the drone's id, a pass per drone) or "
                          "world (a pass per world, a value per drone out: less work) (default: agent)")

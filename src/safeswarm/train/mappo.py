@@ -229,7 +229,10 @@ class MAPPO:
         cfg = self.cfg
         last_value = self.value(lr, obs)
         done = traj["done"][..., None]
-        adv, ret = gae(traj["reward"], traj["value"], last_value, traj["terminal"], traj["truncated"][..., None] & ~traj["terminal"],
+        cut_off = traj["truncated"][..., None] & ~traj["terminal"]
+        if cfg.time_limit == "end":  # the time limit ends the episode: nothing to bootstrap
+            cut_off = jnp.zeros_like(cut_off)
+        adv, ret = gae(traj["reward"], traj["value"], last_value, traj["terminal"], cut_off,
                        done, traj["final_value"], cfg.gamma, cfg.gae_lambda)
         mask = traj["active"]
 

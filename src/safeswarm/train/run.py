@@ -110,6 +110,7 @@ def prepare_folder(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, 
         # per-world critic had MAPPO's agent critic.
         previous["train"].setdefault("action_frame", "world")
         previous["train"].setdefault("critic", "agent")
+        previous["train"].setdefault("time_limit", "bootstrap")  # runs from before the option
         # Runs from before the curriculum trained on the scenario alone, to the end of their budget.
         for k, v in {"curriculum": False, "gate": 0.9, "gate_window": 5, "patience": 0, "lr_drops": 2}.items():
             previous["train"].setdefault(k, v)
