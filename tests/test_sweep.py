@@ -64,3 +64,14 @@ def test_two_runs_on_a_local_ray_cluster_and_a_killed_one_resumes(tmp_path):
     argv[argv.index("--out") + 1] = str(straight)
     assert _cli(*argv).wait(timeout=600) == 0
     assert _metrics(victim) == _metrics(straight)
+
+
+def test_every_train_option_a_sweep_may_vary_is_a_flag_of_train():
+    import argparse
+
+    from safeswarm.cli import build_parser
+    from safeswarm.train.sweep import TRAIN_OPTIONS
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    flags = {s for action in sub.choices["train"]._actions for s in action.option_strings}
+    assert {f"--{name}" for name in TRAIN_OPTIONS} <= flags, {f"--{n}" for n in TRAIN_OPTIONS} - flags
