@@ -29,8 +29,6 @@ def _out_folder(path: str, make: bool = True) -> Path:
     """An output folder, checked up front: not a file, and the nearest folder that exists on its
     way accepts a file (probed with one, removed at once); made if missing unless `make` is
     False (a command that may still refuse its input makes it only once it writes)."""
-    import tempfile
-
     out = Path(path)
     if out.exists() and not out.is_dir():
         raise SafeSwarmError(f"--out {path}: is a file, not a folder")
@@ -39,14 +37,25 @@ def _out_folder(path: str, make: bool = True) -> Path:
         there = there.parent
     if not there.is_dir():
         raise SafeSwarmError(f"--out {path}: {there} is a file, not a folder")
-    try:
-        with tempfile.NamedTemporaryFile(dir=there, prefix=".safeswarm-probe-"):
-            pass
-        if make:
+    _probe(there, f"--out {path}: cannot write there")
+    if make:
+        try:
             out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise SafeSwarmError(f"--out {path}: cannot write there ({e.strerror})") from None
+        except OSError as e:
+            raise SafeSwarmError(f"--out {path}: cannot write there ({e.strerror})") from None
     return out
+
+
+def _probe(folder: Path, refusal: str) -> None:
+    """Refuse (`refusal`, with the system's reason) a folder that does not accept a file: one is
+    made there and removed at once, which no permission bit or mount option can fool."""
+    import tempfile
+
+    try:
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".safeswarm-probe-"):
+            pass
+    except OSError as e:
+        raise SafeSwarmError(f"{refusal} ({e.strerror})") from None
 
 
 def _devices_for(cores: int, worlds: int) -> int:
@@ -66,11 +75,15 @@ SEED_MAX = 2**31 - 1
 """The largest seed: JAX's and numpy's generators take it (and it fits JAX's default int32)."""
 
 
-def _seed(text: str) -> int:
+def _whole_number(text: str) -> int:
     try:
-        value = int(text)
+        return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+
+
+def _seed(text: str) -> int:
+    value = _whole_number(text)
     if not 0 <= value <= SEED_MAX:
         raise argparse.ArgumentTypeError(f"must be in 0..{SEED_MAX}, got {value}")
     return value
@@ -91,10 +104,7 @@ def _positive_number(text: str) -> float:
 
 
 def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    value = _whole_number(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
     return value
@@ -393,7 +403,6 @@ def cmd_bench_learn(args: argparse.Namespace) -> int:
 def _check_writable(path: str, flag: str = "--json") -> None:
     """Refuse an output file that cannot be written before any work is done."""
     import os
-    import tempfile
 
     target = Path(path)
     if target.is_dir():
@@ -402,11 +411,8 @@ def _check_writable(path: str, flag: str = "--json") -> None:
         raise SafeSwarmError(f"{flag} {path}: folder {target.parent} does not exist")
     if target.exists() and not os.access(target, os.W_OK):
         raise SafeSwarmError(f"{flag} {path}: not writable")
-    try:  # the atomic write's temporary file goes beside the target: try making one there
-        with tempfile.NamedTemporaryFile(dir=target.parent, prefix=f".{target.name}.probe-"):
-            pass
-    except OSError as e:
-        raise SafeSwarmError(f"{flag} {path}: cannot write in {target.parent} ({e.strerror})") from None
+    # The atomic write's temporary file goes beside the target: try making one there.
+    _probe(target.parent, f"{flag} {path}: cannot write in {target.parent}")
 
 
 def _train_setup(args: argparse.Namespace):
@@ -838,28 +844,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from safeswarm.runtime import configure_jax
+    from safeswarm.runtime import configure_jax, usable_cores
 
+    cores = usable_cores()
     devices = getattr(args, "devices", None)
     if args.func is cmd_sweep and args.workers is None:
-        from safeswarm.runtime import usable_cores
-
-        args.workers = usable_cores()
+        args.workers = cores
     if args.func is cmd_sweep:
         devices = None  # each run sets up its own devices, in its own process
     if args.func in (cmd_train, cmd_bench_learn) and devices is None:
-        from safeswarm.runtime import usable_cores
-
-        devices = args.devices = _devices_for(usable_cores(), getattr(args, "worlds", None) or 1024)
+        devices = args.devices = _devices_for(cores, getattr(args, "worlds", None) or 1024)
     most = max(devices) if isinstance(devices, list) else devices
-    from safeswarm.runtime import usable_cores
-
-    if most is not None and most > usable_cores():
-        print(f"safeswarm: error: --devices {most}: this machine gives this process {usable_cores()} core(s); "
-              "a host device per core is the most that helps", file=sys.stderr)
-        return 2
-    configure_jax(host_devices=most)
     try:
+        if most is not None and most > cores:
+            raise SafeSwarmError(f"--devices {most}: this machine gives this process {cores} core(s); "
+                                 "a host device per core is the most that helps")
+        configure_jax(host_devices=most)
         if getattr(args, "json", None):  # every command's --json, checked before any work
             _check_writable(args.json)
         return args.func(args)
