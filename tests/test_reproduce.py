@@ -74,16 +74,18 @@ def test_a_difference_is_marked_by_a_paired_test_on_the_same_episodes():
         return {"success": success, "collision": np.zeros(n, bool), "precision_cm": precision,
                 "time_s": np.full(n, np.nan)}
 
-    rows = [suite.Row(base, "static", {}), suite.Row(other, "static", {})]
-    suite._mark_significance(rows, {0: outcomes(ours, err), 1: outcomes(theirs, err + 0.5)})
+    rows = [suite.Row(base, "static", {}, outcomes=outcomes(ours, err)),
+            suite.Row(other, "static", {}, outcomes=outcomes(theirs, err + 0.5))]
+    suite._mark_significance(rows)
     assert rows[1].significant["success_ci95"] is True and rows[1].p_values["success_ci95"] < 0.01
     assert rows[1].significant["precision_ci95"] is True
     assert rows[1].significant["collision_ci95"] is False  # no discordant pair
     assert rows[1].significant["time_ci95"] is False  # no landing time to compare: never marked
     close = ours.copy()
     close[10:13] = False  # 3 more failures, all one way: p = 0.25
-    rows = [suite.Row(base, "static", {}), suite.Row(other, "static", {})]
-    suite._mark_significance(rows, {0: outcomes(ours, err), 1: outcomes(close, err)})
+    rows = [suite.Row(base, "static", {}, outcomes=outcomes(ours, err)),
+            suite.Row(other, "static", {}, outcomes=outcomes(close, err))]
+    suite._mark_significance(rows)
     assert rows[1].significant == {"success_ci95": False, "collision_ci95": False, "precision_ci95": False,
                                    "time_ci95": False}
     assert mcnemar(close, ours) == 0.25
@@ -116,6 +118,9 @@ def test_retrained_rows_agree_with_the_shipped_unless_a_paired_test_says_otherwi
     assert "1 of 2 rows agree" in text and "differs: success" in text and "| agrees |" in text
     saved = json.loads((tmp_path / "results.json").read_text())["retrained_vs_shipped"]
     assert [a["differs"] for a in saved] == [[], ["success"]]
+    # Only the methods whose policies were retrained are flown again to compare.
+    plan = suite.Plan(n, 0, n, trained=(("pretrained:static", "runs/static"), ("pretrained:ppo", "runs/ppo")))
+    assert [m.key for m in suite.retrained_methods(plan)] == ["safeswarm", "ppo"]
 
 
 def test_train_plan_retrains_each_shipped_policy_once_in_dependency_order(tmp_path):

@@ -241,8 +241,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         from dataclasses import replace
 
         print("reproduce --train: the shipped policies on the same episodes, to compare", flush=True)
-        shipped, _, _ = suite.run_suite(replace(plan, trained=()), pybullet_episodes=0, workers=args.workers,
-                                        jobs=args.jobs, progress=not args.quiet)
+        shipped, _, _ = suite.run_suite(replace(plan, trained=()), suite.retrained_methods(plan), pybullet_episodes=0,
+                                        workers=args.workers, jobs=args.jobs, progress=not args.quiet)
         agreement = suite.against_shipped(rows, shipped, args.seed)
     md, page = suite.write_report(out, rows, images, suite.command_line(), episodes, args.seed,
                                   time.perf_counter() - t0, engines=engines, agreement=agreement)

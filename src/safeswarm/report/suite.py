@@ -338,7 +338,7 @@ def run_suite(plan: Plan, methods=METHODS, scenarios=SCENARIOS, pybullet_episode
 
     for i, f in flown.items():
         rows[i].outcomes = per_episode(f[1])
-    _mark_significance(rows, {i: r.outcomes for i, r in enumerate(rows) if r.outcomes is not None}, plan.seed)
+    _mark_significance(rows, plan.seed)
 
     engines: list[dict] = []
     for name, policy in engine_policy.items():
@@ -415,17 +415,23 @@ def paired_tests(a: dict, b: dict, seed: int = 0) -> dict[str, float]:
             for key, v in TESTS.items()}
 
 
-def _mark_significance(rows: list[Row], per_episode: dict[int, dict], seed: int = 0) -> None:
-    """Against SafeSwarm on the same scenario — the same episodes, so a paired test: a
-    difference counts where its p-value is below LEVEL. `per_episode`: row index → its
-    per-episode outcomes."""
-    ref = {r.scenario: i for i, r in enumerate(rows) if r.method.key == "safeswarm" and i in per_episode}
-    for i, r in enumerate(rows):
+def _mark_significance(rows: list[Row], seed: int = 0) -> None:
+    """Against SafeSwarm on the same scenario — the same episodes, so a paired test on the
+    rows' per-episode outcomes: a difference counts where its p-value is below LEVEL."""
+    ref = {r.scenario: r for r in rows if r.method.key == "safeswarm" and r.outcomes is not None}
+    for r in rows:
         base = ref.get(r.scenario)
-        if i not in per_episode or base is None or r.method.key == "safeswarm":
+        if r.outcomes is None or base is None or r.method.key == "safeswarm":
             continue
-        r.p_values = paired_tests(per_episode[i], per_episode[base], seed)
+        r.p_values = paired_tests(r.outcomes, base.outcomes, seed)
         r.significant = {key: bool(p < LEVEL) for key, p in r.p_values.items()}
+
+
+def retrained_methods(plan: Plan, methods=METHODS) -> list[Method]:
+    """The methods with a policy `plan` retrained on some scenario: the only rows `reproduce
+    --train` must fly again with the shipped policies to compare (the others are the same)."""
+    trained = dict(plan.trained)
+    return [m for m in methods if any(m.policy.format(scenario=s) in trained for s in m.scenarios)]
 
 
 def against_shipped(retrained: list[Row], shipped: list[Row], seed: int = 0) -> list[dict]:
