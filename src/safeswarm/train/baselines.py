@@ -32,7 +32,6 @@ from tqdm import tqdm
 from safeswarm.env.gymnax_env import SingleDroneLanding
 from safeswarm.env.landing_env import LandingEnv
 from safeswarm.errors import SafeSwarmError
-from safeswarm.files import write_text_atomic
 from safeswarm.safety.barriers import SafetyConfig
 from safeswarm.scenario.spec import Scenario
 from safeswarm.train import checkpoint, curriculum
@@ -206,7 +205,8 @@ def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | No
     `checkpoint_every` chunks), the actor and normaliser carried from stage to stage."""
     import optax
 
-    from safeswarm.train.run import check_init_actor, describe_plan, ignoring_unseen_inputs, prepare_folder
+    from safeswarm.train.run import (check_init_actor, describe_plan, ignoring_unseen_inputs, prepare_folder,
+                                     resumed_course, resumed_history)
 
     check_init_actor(cfg)
     plan = curriculum.stages(sc) if cfg.curriculum else [curriculum.Stage(sc.name, sc)]
@@ -217,7 +217,6 @@ def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | No
         ts = start_actor_from(Path(cfg.init_actor), algo, ts, env.env, cfg)
     prepare_folder(sc, cfg, safety, out)
     log_path = out / "metrics.jsonl"
-    history: list[dict] = []
     txs: dict[float, object] = {}
 
     def at_rate(ts, scale: float):
@@ -227,18 +226,11 @@ def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | No
             txs[scale] = optax.chain(optax.clip(cfg.max_grad_norm), optax.adam(learning_rate=cfg.lr * scale))
         return with_learning_rate(ts, txs[scale])
 
-    lr_scale = float(meta.get("lr_scale", 1.0))
-    if meta:
-        ts, _ = checkpoint.load(out, "checkpoint", at_rate(ts, lr_scale))
-        if log_path.exists():
-            history = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()][:int(meta["update"])]
-        write_text_atomic(log_path, "".join(json.dumps(h) + "\n" for h in history))
     start = int(meta.get("update", 0))
-    kept = checkpoint.read_meta(out, "policy") if (out / "policy.json").exists() else {}
-    course = curriculum.Course(len(plan), cfg.gate, cfg.gate_window, cfg.patience, cfg.lr_drops,
-                               every=cfg.checkpoint_every, history=history, index=index, lr_scale=lr_scale,
-                               best=tuple(kept["score"]) if "score" in kept and kept.get("stage") == len(plan) - 1
-                               else None, finished=meta.get("finished"))
+    history = resumed_history(log_path, start)
+    course = resumed_course(out, plan, cfg, meta, history, every=cfg.checkpoint_every)
+    if meta:
+        ts, _ = checkpoint.load(out, "checkpoint", at_rate(ts, course.lr_scale))
     if announce is not None:
         announce(describe_plan(plan, cfg, every=cfg.checkpoint_every)
                  + (f" (finished: {course.finished})" if course.finished else ""))
@@ -255,7 +247,7 @@ def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | No
             ts = step(ts)
             scored = (u + 1) % cfg.checkpoint_every == 0 or u + 1 == end
             m = {"update": u + 1, "agent_steps": (u + 1) * chunk, "wall_s": time.perf_counter() - t0,
-                 "stage": index, "stage_name": plan[index].name, "lr_scale": course.lr_scale}
+                 "stage": course.index, "stage_name": plan[course.index].name, "lr_scale": course.lr_scale}
             keep, event = False, ""
             if scored:
                 summary = evaluate(ts)
@@ -265,9 +257,9 @@ def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | No
                 m["time_s"] = math.nan if m["time_s"] is None else m["time_s"]
                 for k in ("success_rate", "collision_rate"):
                     board.add_scalar(f"train/{k}", m[k], m["agent_steps"])
-                board.add_scalar("train/stage", index, m["agent_steps"])
+                board.add_scalar("train/stage", course.index, m["agent_steps"])
                 board.add_scalar("train/lr", cfg.lr * course.lr_scale, m["agent_steps"])
-                bar.set_postfix(stage=f"{index + 1}/{len(plan)} {plan[index].name}",
+                bar.set_postfix(stage=f"{course.index + 1}/{len(plan)} {plan[course.index].name}",
                                 success=f"{m['success_rate']:.0%}", collide=f"{m['collision_rate']:.0%}")
                 keep, event = course.observe(m)
             history.append(m)
@@ -279,23 +271,22 @@ def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | No
             board.flush()
             # The policy before the checkpoint that records it: killed in between, the resumed
             # run repeats this chunk exactly and writes the same policy again.
-            if keep or index < len(plan) - 1:
-                save_policy(out, algo, ts, plan[index].scenario, cfg, env.env.obs_size,
-                            {"update": u + 1, "stage": index, **({"score": list(course.best), "selected":
+            if keep or course.index < len(plan) - 1:
+                save_policy(out, algo, ts, plan[course.index].scenario, cfg, env.env.obs_size,
+                            {"update": u + 1, "stage": course.index, **({"score": list(course.best), "selected":
                              f"best evaluated success, then touchdown error ({EVAL_EPISODES} episodes of "
-                             f"{plan[index].name} per evaluation)"} if keep else {})})
+                             f"{plan[course.index].name} per evaluation)"} if keep else {})})
             if event == "advance":  # the next stage: its own worlds, a fresh critic; the actor flies on
                 tree = ignoring_unseen_inputs(to_policy_tree(algo, ts, env.env.obs_size)[0])
-                index += 1
-                env, algo, ts, evaluate = _stage_learner(plan[index], index, cfg, safety)
+                env, algo, ts, evaluate = _stage_learner(plan[course.index], course.index, cfg, safety)
                 ts = from_policy_tree(algo, ts, tree, env.env.obs_size)
                 step = jax.jit(lambda ts: algo.train(train_state=ts)[0])
                 if progress:
-                    tqdm.write(f"update {u + 1}: stage {index + 1}/{len(plan)}, {plan[index].name}")
+                    tqdm.write(f"update {u + 1}: stage {course.index + 1}/{len(plan)}, {plan[course.index].name}")
             elif event == "drop":
                 ts = at_rate(ts, course.lr_scale)
-            ck = {"update": u + 1, "scenario": sc.name, "algo": cfg.algo, "stage": index,
-                  "stage_name": plan[index].name, "lr_scale": course.lr_scale}
+            ck = {"update": u + 1, "scenario": sc.name, "algo": cfg.algo, "stage": course.index,
+                  "stage_name": plan[course.index].name, "lr_scale": course.lr_scale}
             if course.finished:
                 ck["finished"] = course.finished
             checkpoint.save(out, "checkpoint", ts, ck)

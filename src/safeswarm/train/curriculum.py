@@ -184,6 +184,10 @@ class Course:
         return math.ceil(updates / self.every)
 
     @property
+    def _window(self) -> int:
+        return max(1, self._n(self.window))
+
+    @property
     def last(self) -> bool:
         return self.index == self.stages - 1
 
@@ -197,16 +201,15 @@ class Course:
 
     def _restart(self) -> None:
         """The stage's plateau tracker and first gate, as the run had them after its lines."""
-        w = max(1, self._n(self.window))
-        self.plateau = Plateau(self._n(self.patience if self.last else STAGE_PATIENCE), w)
+        self.plateau = Plateau(self._n(self.patience if self.last else STAGE_PATIENCE), self._window)
         replay(self.plateau, self._lines())
         success = self._of_stage("success_rate")
-        self.gate_at = next((i for i in range(1, len(success) + 1) if gate_met(success[:i], self.gate, w)), None)
+        self.gate_at = next((i for i in range(1, len(success) + 1)
+                             if gate_met(success[:i], self.gate, self._window)), None)
 
     def score(self) -> tuple[float, float]:
-        w = max(1, self._n(self.window))
-        return (round(smoothed(self._of_stage("success_rate"), w), 2),
-                -landed_mean(self._of_stage("precision_cm"), w))
+        return (round(smoothed(self._of_stage("success_rate"), self._window), 2),
+                -landed_mean(self._of_stage("precision_cm"), self._window))
 
     def observe(self, line: dict) -> tuple[bool, str]:
         """(keep, event): keep — the policy of this line is the best so far on the last stage (a
@@ -218,7 +221,7 @@ class Course:
         flat = self.plateau.update(*([h.get(k, math.nan) for h in self._lines()]
                                      for k in ("success_rate", "precision_cm", "time_s")))
         success = self._of_stage("success_rate")
-        met = gate_met(success, self.gate, max(1, self._n(self.window)))
+        met = gate_met(success, self.gate, self._window)
         self.gate_at = self.gate_at or (len(success) if met else None)
         if not self.last:
             if met and (flat or len(success) - self.gate_at >= self._n(STAGE_SETTLE)):

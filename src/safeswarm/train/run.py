@@ -120,6 +120,28 @@ def prepare_folder(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, 
     write_text_atomic(config_path, json.dumps(described, indent=2) + "\n")
 
 
+def resumed_history(log_path: Path, done: int) -> list[dict]:
+    """The metrics lines of a run's first `done` updates, those of its checkpoint; lines written
+    after it were logged by the interrupted process and are redone, so the log is cut back to
+    them (atomically)."""
+    if not log_path.exists():
+        return []
+    history = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()][:done]
+    write_text_atomic(log_path, "".join(json.dumps(h) + "\n" for h in history))
+    return history
+
+
+def resumed_course(out: Path, plan: list[curriculum.Stage], cfg: TrainConfig, meta: dict, history: list[dict],
+                   every: int = 1) -> curriculum.Course:
+    """Where the run in `out` stands on its stages, from its checkpoint's `meta`, its metrics
+    lines and the score of the policy it kept on the last stage."""
+    kept = checkpoint.read_meta(out, "policy") if (out / "policy.json").exists() else {}
+    best = tuple(kept["score"]) if "score" in kept and kept.get("stage") == len(plan) - 1 else None
+    return curriculum.Course(len(plan), cfg.gate, cfg.gate_window, cfg.patience, cfg.lr_drops, every=every,
+                             history=history, index=int(meta.get("stage", 0)),
+                             lr_scale=float(meta.get("lr_scale", 1.0)), best=best, finished=meta.get("finished"))
+
+
 def _stage_runner(stage: curriculum.Stage, index: int, cfg: TrainConfig, safety: SafetyConfig | None):
     """The environment, learner and fresh runner state of one stage (its own key stream)."""
     env = LandingEnv(stage.scenario, cfg.worlds // cfg.devices, safety, final_obs=True)
@@ -167,18 +189,10 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
         rs = rs.replace(learner=start_actor_from(Path(cfg.init_actor), rs.learner, env, cfg))
     prepare_folder(sc, cfg, safety, out)
     log_path = out / "metrics.jsonl"
-    history: list[dict] = []
     if meta:
         rs, _ = checkpoint.load(out, "checkpoint", rs)
-        done = int(rs.update)
-        if log_path.exists():  # lines written after the checkpoint are redone
-            history = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()][:done]
-        write_text_atomic(log_path, "".join(json.dumps(h) + "\n" for h in history))
-    kept = checkpoint.read_meta(out, "policy") if (out / "policy.json").exists() else {}
-    course = curriculum.Course(len(plan), cfg.gate, cfg.gate_window, cfg.patience, cfg.lr_drops, history=history,
-                               index=index, lr_scale=float(meta.get("lr_scale", 1.0)),
-                               best=tuple(kept["score"]) if "score" in kept and kept.get("stage") == len(plan) - 1
-                               else None, finished=meta.get("finished"))
+    history = resumed_history(log_path, int(rs.update))
+    course = resumed_course(out, plan, cfg, meta, history)
     if announce is not None:
         announce(describe_plan(plan, cfg) + (f" (finished: {course.finished})" if course.finished else ""))
     start = int(rs.update)
@@ -196,46 +210,47 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
             rs, metrics = algo.iterate(rs, course.lr_scale)
             m = {k: float(v) for k, v in jax.device_get(metrics).items()}
             steps += cfg.worlds * cfg.rollout * env.n_agents
-            m.update(update=u + 1, agent_steps=steps, wall_s=time.perf_counter() - t0, stage=index,
-                     stage_name=plan[index].name, lr_scale=course.lr_scale)
+            m.update(update=u + 1, agent_steps=steps, wall_s=time.perf_counter() - t0, stage=course.index,
+                     stage_name=plan[course.index].name, lr_scale=course.lr_scale)
             history.append(m)
             log.write(json.dumps(m) + "\n")
             log.flush()
             for k in METRICS:
                 if m[k] == m[k]:  # NaN (no landing to measure) is left out of the curves
                     board.add_scalar(f"train/{k}", m[k], steps)
-            board.add_scalar("train/stage", index, steps)
+            board.add_scalar("train/stage", course.index, steps)
             board.add_scalar("train/lr", cfg.lr * course.lr_scale, steps)
-            bar.set_postfix(stage=f"{index + 1}/{len(plan)} {plan[index].name}", success=f"{m['success_rate']:.0%}",
-                            collide=f"{m['collision_rate']:.0%}", reward=f"{m['reward']:.3f}")
+            bar.set_postfix(stage=f"{course.index + 1}/{len(plan)} {plan[course.index].name}",
+                            success=f"{m['success_rate']:.0%}", collide=f"{m['collision_rate']:.0%}",
+                            reward=f"{m['reward']:.3f}")
             bar.update(1)
             stop = stop_when is not None and stop_when(history)
             # On the last stage the policy kept is the best so far: a late slump does not replace it.
             keep, event = course.observe(m)
             if keep:
-                save_policy(out, algo, rs.learner, plan[index].scenario, cfg,
-                            {"update": u + 1, "stage": index, "score": list(course.best),
+                save_policy(out, algo, rs.learner, plan[course.index].scenario, cfg,
+                            {"update": u + 1, "stage": course.index, "score": list(course.best),
                              "selected": f"best training success, then touchdown error, over {cfg.gate_window} "
-                                         f"updates of {plan[index].name}"})
+                                         f"updates of {plan[course.index].name}"})
             if event == "advance":
                 # The next stage: its own worlds, a fresh critic; the actor flies on.
-                index += 1
                 prev = rs.learner
-                env, algo, rs = _stage_runner(plan[index], index, cfg, safety)
+                env, algo, rs = _stage_runner(plan[course.index], course.index, cfg, safety)
                 carried = ignoring_unseen_inputs({"actor": prev.params.actor, "obs_stats": prev.obs_stats})
                 rs = rs.replace(update=jnp.array(u + 1), learner=rs.learner.replace(
                     params=rs.learner.params.replace(actor=carried["actor"]), obs_stats=carried["obs_stats"]))
                 if progress:
-                    tqdm.write(f"update {u + 1}: stage {index + 1}/{len(plan)}, {plan[index].name}")
+                    tqdm.write(f"update {u + 1}: stage {course.index + 1}/{len(plan)}, {plan[course.index].name}")
             if (u + 1) % cfg.checkpoint_every == 0 or u + 1 == end or stop or event:
                 board.flush()  # every event up to a checkpoint is on disk before it
-                ck = {"update": u + 1, "scenario": sc.name, "stage": index, "stage_name": plan[index].name,
-                      "lr_scale": course.lr_scale}
+                ck = {"update": u + 1, "scenario": sc.name, "stage": course.index,
+                      "stage_name": plan[course.index].name, "lr_scale": course.lr_scale}
                 if course.finished:
                     ck["finished"] = course.finished
                 checkpoint.save(out, "checkpoint", rs, ck)
-                if index < len(plan) - 1 or event == "advance":  # an earlier stage's policy: the latest
-                    save_policy(out, algo, rs.learner, plan[index].scenario, cfg, {"update": u + 1, "stage": index})
+                if course.index < len(plan) - 1 or event == "advance":  # an earlier stage's policy: the latest
+                    save_policy(out, algo, rs.learner, plan[course.index].scenario, cfg,
+                                {"update": u + 1, "stage": course.index})
             if stop or course.finished:
                 break
     bar.close()
