@@ -146,9 +146,8 @@ class SwarmFile:
         for f in ("stale_mocap_s", "disagreement_m", "overrun_s", "link_timeout_s", "landing_height", "low_battery_v"):
             if not getattr(self.interlocks, f) > 0:
                 raise SafeSwarmError(f"interlocks.{f}: must be > 0")
-        for f in ("takeoff_s",):
-            if not getattr(self, f) > 0:
-                raise SafeSwarmError(f"{f}: must be > 0 (got {getattr(self, f)})")
+        if not self.takeoff_s > 0:
+            raise SafeSwarmError(f"takeoff_s: must be > 0 (got {self.takeoff_s})")
         if not self.mocap.timeout_s > 0:
             raise SafeSwarmError(f"mocap.timeout_s: must be > 0 (got {self.mocap.timeout_s})")
         pads = [d.pad or tuple(d.pad_pose) for d in self.drones]

@@ -86,12 +86,16 @@ class _StrictLoader(yaml.SafeLoader):
     last silently: a file would not mean what it says)."""
 
 
+class _KeyTwice(yaml.constructor.ConstructorError):
+    """A mapping names one key twice."""
+
+
 def _mapping(loader: _StrictLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
     seen = set()
     for key_node, _ in node.value:
         key = loader.construct_object(key_node, deep=deep)
         if key in seen:
-            raise yaml.constructor.ConstructorError(None, None, f"key {key!r} given twice", key_node.start_mark)
+            raise _KeyTwice(None, None, f"key {key!r} given twice", key_node.start_mark)
         seen.add(key)
     return loader.construct_mapping(node, deep=deep)
 
@@ -112,7 +116,7 @@ def read_yaml(path: Path, label: str) -> Any:
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
-        what = f": {err.problem}" if getattr(err, "problem", None) and "twice" in str(err.problem) else ""
+        what = f": {err.problem}" if isinstance(err, _KeyTwice) else ""
         raise SafeSwarmError(f"{label}: malformed YAML{where}{what}") from None
     if data is None:
         raise SafeSwarmError(f"{label}: empty")
