@@ -157,32 +157,38 @@ def cmd_bench_learn(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench(bsub, name: str, func, what: str, scenario=SCENARIO_ARG, **about) -> argparse.ArgumentParser:
+    """One benchmark's parser, with what every benchmark takes: its scenario (`scenario`: that
+    option's settings) and --json, for `what` it prints."""
+    p = bsub.add_parser(name, **about)
+    p.add_argument("--scenario", **scenario)
+    p.add_argument("--json", help=f"also write {what} to this JSON file")
+    p.set_defaults(func=func)
+    return p
+
+
 def add_parsers(sub) -> None:
     bench = sub.add_parser("bench", help="benchmarks", description="Throughput benchmarks.")
     bsub = bench.add_subparsers(dest="bench", required=True)
-    be = bsub.add_parser("env", help="environment vs raw crazyflow throughput",
-                         description="Drone control-steps per second of the full environment beside "
-                                     "crazyflow alone, same drones, same rates, same run.")
-    be.add_argument("--scenario", **SCENARIO_ARG)
+    be = _bench(bsub, "env", cmd_bench_env, "the figures",
+                help="environment vs raw crazyflow throughput",
+                description="Drone control-steps per second of the full environment beside "
+                            "crazyflow alone, same drones, same rates, same run.")
     be.add_argument("--worlds", type=_positive_int, nargs="+", default=[1, 256, 1024, 4096])
     be.add_argument("--drones", type=_positive_int, nargs="+", default=[4, 16])
     be.add_argument("--seconds", type=_positive_number, default=3.0, help="timing window per measurement")
-    be.add_argument("--json", help="also write the figures to this JSON file")
-    be.set_defaults(func=cmd_bench_env)
-    bf = bsub.add_parser("filter", help="safety-filter QP throughput and its cost in the environment",
-                         description="QPs per second of the exact CBF-QP at one batch size, and the "
-                                     "environment's step time with the filter off and on, same run.")
-    bf.add_argument("--scenario", **SCENARIO_ARG)
+    bf = _bench(bsub, "filter", cmd_bench_filter, "the figures",
+                help="safety-filter QP throughput and its cost in the environment",
+                description="QPs per second of the exact CBF-QP at one batch size, and the "
+                            "environment's step time with the filter off and on, same run.")
     bf.add_argument("--batch", type=_positive_int, default=4096, help="QPs solved at once (default: 4096)")
     bf.add_argument("--worlds", type=_positive_int, default=1024, help="worlds for the step timing (default: 1024)")
     bf.add_argument("--seconds", type=_positive_number, default=5.0, help="timing window per measurement")
-    bf.add_argument("--json", help="also write the figures to this JSON file")
-    bf.set_defaults(func=cmd_bench_filter)
 
-    bp = bsub.add_parser("pybullet", help="PyBullet backend throughput (1/N drones, 1/W Ray workers) beside the fast simulator",
-                         description="Drone control-steps per second of the PyBullet backend for each swarm size "
-                                     "and worker count, and of the fast simulator on the same scenario, same run.")
-    bp.add_argument("--scenario", **SCENARIO_ARG)
+    bp = _bench(bsub, "pybullet", cmd_bench_pybullet, "the rows",
+                help="PyBullet backend throughput (1/N drones, 1/W Ray workers) beside the fast simulator",
+                description="Drone control-steps per second of the PyBullet backend for each swarm size "
+                            "and worker count, and of the fast simulator on the same scenario, same run.")
     bp.add_argument("--drones", type=_positive_int, nargs="+", default=[1, 4], help="swarm sizes (default: 1 4)")
     bp.add_argument("--workers", type=_positive_int, nargs="+", default=[1, 2], help="Ray workers (default: 1 2)")
     bp.add_argument("--episodes", type=_positive_int, default=64,
@@ -191,29 +197,26 @@ def add_parsers(sub) -> None:
                     help="episodes flown side by side per process, each width a row; the first is the baseline "
                          "and Ray rows use the widest (default: 1 32)")
     bp.add_argument("--fast-worlds", type=_positive_int, default=1024, help="fast-simulator batch (default: 1024)")
-    bp.add_argument("--json", help="also write the rows to this JSON file")
-    bp.set_defaults(func=cmd_bench_pybullet)
 
-    bl = bsub.add_parser("learn", help="wall time from a fresh start to a training success rate, per scenario and seed",
-                         description="Trains each scenario from nothing with train's defaults (the curriculum "
-                                     "included) until the training success rate on the scenario itself, averaged "
-                                     "over 5 updates, reaches --target; prints the wall time, updates and "
-                                     "agent-steps of each run.")
-    bl.add_argument("--scenario", nargs="+", default=["static"], help="built-in names or YAML files (default: static)")
+    bl = _bench(bsub, "learn", cmd_bench_learn, "the rows",
+                scenario=dict(nargs="+", default=["static"], help="built-in names or YAML files (default: static)"),
+                help="wall time from a fresh start to a training success rate, per scenario and seed",
+                description="Trains each scenario from nothing with train's defaults (the curriculum "
+                            "included) until the training success rate on the scenario itself, averaged "
+                            "over 5 updates, reaches --target; prints the wall time, updates and "
+                            "agent-steps of each run.")
     bl.add_argument("--seeds", type=_seed, nargs="+", default=[0], help="(default: 0)")
     bl.add_argument("--target", type=_positive_number, default=0.95, help="training success rate (default: 0.95)")
     bl.add_argument("--max-updates", type=_positive_int, default=2000, help="give up after this many (default: 2000)")
     bl.add_argument("--devices", type=_positive_int, help="XLA host devices (default: every core, as train)")
     bl.add_argument("--safety", **SAFETY_ARG)
     bl.add_argument("--quiet", action="store_true", help="no progress bars")
-    bl.add_argument("--json", help="also write the rows to this JSON file")
-    bl.set_defaults(func=cmd_bench_learn)
 
-    bt = bsub.add_parser("train", help="end-to-end training throughput, and time to a target success rate",
-                         description="Agent-steps per second of MAPPO (rollout through the safety filter + "
-                                     "update) on each device count, same run; with --target, the wall time "
-                                     "of a fresh run to that training success rate.")
-    bt.add_argument("--scenario", **SCENARIO_ARG)
+    bt = _bench(bsub, "train", cmd_bench_train, "the figures",
+                help="end-to-end training throughput, and time to a target success rate",
+                description="Agent-steps per second of MAPPO (rollout through the safety filter + "
+                            "update) on each device count, same run; with --target, the wall time "
+                            "of a fresh run to that training success rate.")
     bt.add_argument("--safety", **SAFETY_ARG)
     bt.add_argument("--worlds", type=_positive_int, default=1024, help="(default: 1024)")
     bt.add_argument("--devices", type=_positive_int, nargs="+", default=[1, 2],
@@ -236,5 +239,3 @@ def add_parsers(sub) -> None:
     bt.add_argument("--target", type=_positive_number, help="also train until this training success rate")
     bt.add_argument("--max-updates", type=_positive_int, default=1500, help="give up after (default: 1500)")
     bt.add_argument("--quiet", action="store_true", help="no progress bar")
-    bt.add_argument("--json", help="also write the figures to this JSON file")
-    bt.set_defaults(func=cmd_bench_train)

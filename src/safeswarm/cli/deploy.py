@@ -8,6 +8,16 @@ import json
 from safeswarm.cli.common import _out_folder, _positive_int, _positive_number, _seed
 from safeswarm.errors import SafeSwarmError
 
+ABOUT = dict(
+    help="fly a policy on Crazyflies tracked by motion capture (or rehearse it: --sim)",
+    description="The ground station: checks the swarm file, the policy, the mocap server and "
+                "every drone before arming; takes off, streams the policy's filtered velocity "
+                "setpoints and the mocap poses, lands each drone on its pad; interlocks land or "
+                "stop drones on stale mocap, geofence exit, low battery, estimate/mocap "
+                "disagreement, loop overrun, link loss or the operator's key (type e + Enter).",
+)
+"""The command's line in `safeswarm --help` and the opening of its own."""
+
 
 def cmd_deploy(args: argparse.Namespace) -> int:
     from safeswarm.deploy.run import deploy
@@ -156,12 +166,7 @@ def _episodes(args: argparse.Namespace) -> int:
 
 
 def add_parsers(sub) -> None:
-    dp = sub.add_parser("deploy", help="fly a policy on Crazyflies tracked by motion capture (or rehearse it: --sim)",
-                        description="The ground station: checks the swarm file, the policy, the mocap server and "
-                                    "every drone before arming; takes off, streams the policy's filtered velocity "
-                                    "setpoints and the mocap poses, lands each drone on its pad; interlocks land or "
-                                    "stop drones on stale mocap, geofence exit, low battery, estimate/mocap "
-                                    "disagreement, loop overrun, link loss or the operator's key (type e + Enter).")
+    dp = sub.add_parser("deploy", **ABOUT)
     dp.add_argument("--swarm", help="the swarm file (YAML; see docs/deploy.md); not with --episodes")
     dp.add_argument("--policy", default="pretrained:static", help="pretrained:NAME, a run folder or apf")
     dp.add_argument("--sim", action="store_true", help="rehearse: the same station flying the fast simulator in "

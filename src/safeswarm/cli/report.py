@@ -8,6 +8,14 @@ from pathlib import Path
 from safeswarm.cli.common import _check_writable
 from safeswarm.errors import SafeSwarmError
 
+ABOUT = dict(
+    help="training curves of a run folder, or a flight log drawn (PNG)",
+    description="Agent reward, value loss, success and collision rate, drone landing "
+                "rate and filter interventions over training; or, for a flight folder "
+                "of `safeswarm deploy`, its tracks and timeline with the interlock events.",
+)
+"""The command's line in `safeswarm --help` and the opening of its own."""
+
 
 def cmd_report(args: argparse.Namespace) -> int:
     from safeswarm.report.training import training_figure
@@ -28,10 +36,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def add_parsers(sub) -> None:
-    rp = sub.add_parser("report", help="training curves of a run folder, or a flight log drawn (PNG)",
-                        description="Agent reward, value loss, success and collision rate, drone landing "
-                                    "rate and filter interventions over training; or, for a flight folder "
-                                    "of `safeswarm deploy`, its tracks and timeline with the interlock events.")
+    rp = sub.add_parser("report", **ABOUT)
     rp.add_argument("run", help="a folder written by `safeswarm train`, or by `safeswarm deploy`")
     rp.add_argument("--out", help="PNG file (default: RUN/training.png)")
     rp.set_defaults(func=cmd_report)

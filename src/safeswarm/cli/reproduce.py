@@ -7,6 +7,16 @@ import argparse
 from safeswarm.cli.common import _out_folder, _positive_int, _seed
 from safeswarm.errors import SafeSwarmError
 
+ABOUT = dict(
+    help="the paper's experiment suite, as a report folder",
+    description="Every method (SafeSwarm, MARLander-style MARL, PPO and TD3 with and "
+                "without the barrier, PID + potential field) on the same held-out "
+                "episodes of static, moving and crowd; tables beside the paper's "
+                "numbers, training curves, 3D trajectories and an animation, as "
+                "OUT/index.md and a self-contained OUT/index.html.",
+)
+"""The command's line in `safeswarm --help` and the opening of its own."""
+
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
     import time
@@ -50,12 +60,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def add_parsers(sub) -> None:
-    rp2 = sub.add_parser("reproduce", help="the paper's experiment suite, as a report folder",
-                         description="Every method (SafeSwarm, MARLander-style MARL, PPO and TD3 with and "
-                                     "without the barrier, PID + potential field) on the same held-out "
-                                     "episodes of static, moving and crowd; tables beside the paper's "
-                                     "numbers, training curves, 3D trajectories and an animation, as "
-                                     "OUT/index.md and a self-contained OUT/index.html.")
+    rp2 = sub.add_parser("reproduce", **ABOUT)
     rp2.add_argument("--out", default="report", help="report folder (default: report/)")
     rp2.add_argument("--quick", action="store_true", help="200 episodes per row instead of 1,000")
     rp2.add_argument("--episodes", type=_positive_int, help="episodes per row (overrides --quick)")

@@ -36,6 +36,17 @@ def _non_negative(path: str, value: float) -> None:
         _fail(path, f"must be >= 0 (got {value})")
 
 
+def _penalty(path: str, value: float) -> None:
+    if not value <= 0:
+        _fail(path, f"must be <= 0, it is a penalty (got {value})")
+
+
+def _each(path: str, obj, check, names: tuple[str, ...]) -> None:
+    """`check(path.name, value)` on each named field of `obj`."""
+    for name in names:
+        check(f"{path}.{name}", getattr(obj, name))
+
+
 def finite_everywhere(value, path: str) -> None:
     """Every number in a scenario is finite: an infinite speed limit or a NaN reward weight is
     refused by its field's path, before any range check can be fooled by it (NaN compares false
@@ -238,16 +249,10 @@ class Pedestrians:
     """A pedestrian picks a new goal when it reaches its goal or after this many seconds."""
 
     def validate(self, path: str) -> None:
-        if self.count < 0:
-            _fail(f"{path}.count", f"must be >= 0 (got {self.count})")
-        _positive(f"{path}.radius", self.radius)
-        _positive(f"{path}.height", self.height)
+        _each(path, self, _non_negative, ("count", "repulsion_strength"))
+        _each(path, self, _positive, ("radius", "height", "relaxation_time", "repulsion_range", "goal_tolerance",
+                                      "goal_timeout"))
         _range(f"{path}.preferred_speed", self.preferred_speed)
-        _positive(f"{path}.relaxation_time", self.relaxation_time)
-        _non_negative(f"{path}.repulsion_strength", self.repulsion_strength)
-        _positive(f"{path}.repulsion_range", self.repulsion_range)
-        _positive(f"{path}.goal_tolerance", self.goal_tolerance)
-        _positive(f"{path}.goal_timeout", self.goal_timeout)
 
 
 @dataclass(frozen=True)
@@ -289,22 +294,10 @@ class Reward:
     """Metres from the drone's centre at which the proximity penalty starts."""
 
     def validate(self, path: str) -> None:
-        _positive(f"{path}.eps", self.eps)
-        if self.collision_penalty > 0:
-            _fail(f"{path}.collision_penalty", f"must be <= 0 (got {self.collision_penalty})")
-        if self.edge_penalty > 0:
-            _fail(f"{path}.edge_penalty", f"must be <= 0 (got {self.edge_penalty})")
-        if self.gamma > 0:
-            _fail(f"{path}.gamma", f"must be <= 0, it is a penalty (got {self.gamma})")
-        if self.proximity_penalty > 0:
-            _fail(f"{path}.proximity_penalty", f"must be <= 0, it is a penalty (got {self.proximity_penalty})")
-        _positive(f"{path}.proximity_range", self.proximity_range)
-        for f in ("landing_bonus", "precision_bonus", "progress"):
-            if getattr(self, f) < 0:
-                _fail(f"{path}.{f}", f"must be >= 0 (got {getattr(self, f)})")
-        _positive(f"{path}.precision_scale", self.precision_scale)
-        _non_negative(f"{path}.approach_slope", self.approach_slope)
-        _non_negative(f"{path}.approach_height", self.approach_height)
+        _each(path, self, _positive, ("eps", "proximity_range", "precision_scale"))
+        _each(path, self, _penalty, ("collision_penalty", "edge_penalty", "gamma", "proximity_penalty"))
+        _each(path, self, _non_negative, ("landing_bonus", "precision_bonus", "progress", "approach_slope",
+                                          "approach_height"))
 
 
 @dataclass(frozen=True)
