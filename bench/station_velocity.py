@@ -1,8 +1,9 @@
 """Where the station's touchdown error comes from: the evaluator's own episodes flown through the
 ground station (`deploy.episodes.Rehearsal`) with the station's velocity of each drone taken
-three ways — the difference of its two newest mocap poses (the station before), a quadratic
-fitted through the recent frames (`station._track`, the station now), and the simulator's own
-velocity (a diagnostic: no real station has it) — beside the evaluator on the same episodes.
+three ways — the difference of its two newest mocap poses (the station at first), a quadratic
+fitted through the recent frames (`station._track`, its fallback), and the drone's own state
+estimate (`stateEstimate.vx/vy/vz`, the station now; in a rehearsal the simulator's velocity) —
+beside the evaluator on the same episodes.
 The measurement behind docs/deploy.md's agreement section.
 
     python bench/station_velocity.py [--scenario static] [--episodes 30] [--seed 0]
@@ -48,31 +49,18 @@ def main() -> int:
     print(f"{policy} on {args.episodes} episodes of {sc.name}, seed {args.seed}: mean touchdown error")
     print(f"  the evaluator                                           {np.nanmean(flown['error']) * 100:.2f} cm")
 
-    fitted, drones_of = station._track, station.GroundStation._drones
-    made = []
-    init = links.SimSwarm.__init__
+    fitted, own = station._track, links.SimLink.estimate_velocity
+    unheard = lambda self: np.full(3, np.nan)  # noqa: E731  no estimate: the station fits mocap
 
-    def remember(self, *a, **k):
-        init(self, *a, **k)
-        made.append(self)
-
-    def true_velocity(self, now):
-        out = drones_of(self, now)
-        for i, st in enumerate(self.state):
-            st.vel = made[-1].vel[i].copy()
-        return out
-
-    ways = {"mocap, two newest poses (before)": lambda: setattr(station, "_track", two_newest),
-            "mocap, quadratic fit (the station now)": lambda: setattr(station, "_track", fitted),
-            "the simulator's own velocity (diagnostic)": lambda: (
-                setattr(links.SimSwarm, "__init__", remember),
-                setattr(station.GroundStation, "_drones", true_velocity))}
+    ways = {"mocap, two newest poses (before)": (two_newest, unheard),
+            "mocap, quadratic fit (the fallback)": (fitted, unheard),
+            "the drone's own estimate (the station now)": (fitted, own)}
     rehearsal = Rehearsal(sc, policy, SafetyConfig())
-    for name, use in ways.items():
-        use()
+    for name, (track, estimate) in ways.items():
+        station._track, links.SimLink.estimate_velocity = track, estimate
         errors = [rehearsal.fly(keys[k:k + 1])["error"][0] for k in range(args.episodes)]
         print(f"  the station, {name:<45} {np.nanmean(np.array(errors)) * 100:.2f} cm")
-    station._track, station.GroundStation._drones, links.SimSwarm.__init__ = fitted, drones_of, init
+    station._track, links.SimLink.estimate_velocity = fitted, own
     return 0
 
 

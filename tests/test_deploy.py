@@ -243,6 +243,27 @@ def _rate(times):
     return interval_stats(times, 1.0)["rate_hz"]
 
 
+def test_the_station_reads_each_drones_own_velocity_and_fits_mocap_without_it(tmp_path):
+    """The policy's velocity of a drone is the drone's own estimate while it comes in (a real
+    Crazyflie's `stateEstimate.vx/vy/vz`); without it, the fit through the mocap frames."""
+    seen = {}
+
+    def probe(station, sim):
+        sim.close()  # the simulator steps no more: what the drone reports is set here
+        reported = np.array([0.3, -0.2, 0.1])  # what the drone says, though it sits on its pad
+        sim.vel = np.array(sim.vel)
+        sim.vel[0] = reported
+        station._drones(station.clock.now())
+        seen["own"], seen["reported"] = station.state[0].vel.copy(), reported
+        sim.link_lost[0] = True  # no more telemetry: the mocap fit of a drone at rest
+        station._drones(station.clock.now())
+        seen["fitted"] = station.state[0].vel.copy()
+
+    _rehearse(tmp_path, ONE, "pretrained:single", 20.0, after=probe)
+    assert np.allclose(seen["own"], seen["reported"], atol=1e-6)
+    assert np.abs(seen["fitted"]).max() < 0.02
+
+
 def test_simulated_firmware_rules():
     from safeswarm.deploy.links import SETPOINT_CUT_S, SETPOINT_LEVEL_S, WATCHDOG_S, SimSwarm
     from safeswarm.scenario import load
@@ -285,6 +306,7 @@ def test_cflib_over_udp_to_a_simulated_crazyflie_lands_in_order_at_rate(tmp_path
     def telemetry(station, sim):
         link = station.links[0]
         seen["battery"], seen["estimate"], seen["pos"] = link.battery_v(), link.estimate(), sim.pos[0].copy()
+        seen["velocity"], seen["vel"] = link.estimate_velocity().copy(), sim.vel[0].copy()
         # Cut the link: nothing more gets through either way.
         before, heard = len(sim.peers[0].received), link.alive_at()
         sim.link_lost[0] = True
@@ -310,9 +332,11 @@ def test_cflib_over_udp_to_a_simulated_crazyflie_lands_in_order_at_rate(tmp_path
     velocity = arrived("velocity")
     assert _rate(velocity) == pytest.approx(25.0, rel=0.05)
     assert np.diff(arrived("watchdog")).max() < 1.0  # fed well inside its timeout
-    # The log block brought the drone's battery and estimate back through cflib.
+    # The log blocks brought the drone's battery and estimate back through cflib, its velocity
+    # too (streamed at 50 Hz: at most a period behind the simulator's, slewing at 2 m/s^2).
     assert seen["battery"] == pytest.approx(4.1, abs=0.01)
     assert np.abs(seen["estimate"] - seen["pos"]).max() < 0.05
+    assert np.abs(seen["velocity"] - seen["vel"]).max() < 0.1
     assert seen["after_cut"] == 0 and not seen["heard_after_cut"]
 
 

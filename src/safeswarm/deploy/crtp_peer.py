@@ -30,9 +30,8 @@ PARAM, COMMANDER, MEM, LOGGING, LOCALIZATION, GENERIC, HL, SUPERVISOR, PLATFORM,
 
 # The variables this Crazyflie shows: (group, name, cflib type code)
 LOG_FLOAT, LOG_UINT16 = 0x07, 0x02
-LOG_VARIABLES = (("stateEstimate", "x", LOG_FLOAT), ("stateEstimate", "y", LOG_FLOAT),
-                 ("stateEstimate", "z", LOG_FLOAT), ("pm", "vbat", LOG_FLOAT),
-                 ("supervisor", "info", LOG_UINT16))
+LOG_VARIABLES = (*(("stateEstimate", n, LOG_FLOAT) for n in ("x", "y", "z", "vx", "vy", "vz")),
+                 ("pm", "vbat", LOG_FLOAT), ("supervisor", "info", LOG_UINT16))
 LOG_PACK = {LOG_FLOAT: "<f", LOG_UINT16: "<H", 0x01: "<B", 0x03: "<L", 0x04: "<b", 0x05: "<h", 0x06: "<i"}
 PARAM_UINT8, PARAM_FLOAT = 0x08, 0x06
 PARAMS = (("stabilizer", "estimator", PARAM_UINT8, 1), ("kalman", "resetEstimation", PARAM_UINT8, 0),
@@ -204,6 +203,8 @@ class CrtpPeer:
         sw, i = self.swarm, self.i
         g, n, _ = LOG_VARIABLES[ident]
         with sw.lock:
+            if g == "stateEstimate" and n.startswith("v"):
+                return float(sw.vel[i]["xyz".index(n[1])])
             if g == "stateEstimate":
                 return float((sw.pos[i] + sw.estimate_offset[i])["xyz".index(n)])
             if g == "pm":

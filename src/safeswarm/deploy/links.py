@@ -3,7 +3,8 @@
 Both give the station the same calls: connect, arm, takeoff, velocity setpoints, extpos, the
 landing sequence (notify-setpoint-stop, then high-level land: the Crazyflie ignores a land while
 low-level setpoints are still valid), emergency stop and its watchdog, and the telemetry the
-interlocks read (battery, the drone's own position estimate, when it last answered). Every call
+interlocks and the policy read (battery, the drone's own position and velocity estimate, when it
+last answered). Every call
 is recorded with its time, so the tests can check order and rates.
 
 `SimSwarm` is the rehearsal: the fast simulator (one world of the flight's scenario) stepped on
@@ -33,6 +34,8 @@ from safeswarm.errors import SafeSwarmError
 
 SETPOINT_LEVEL_S = 0.5  # firmware: this long without a setpoint, it levels out (here: holds still)
 SETPOINT_CUT_S = 2.0  # and this long, the motors are cut
+ESTIMATE_VARIABLES = tuple(f"stateEstimate.{n}" for n in ("x", "y", "z", "vx", "vy", "vz"))
+"""What the station logs of each drone's own state estimate (its Kalman filter's)."""
 WATCHDOG_S = 1.0  # the emergency-stop watchdog, once fed, cuts the motors after this long unfed
 
 
@@ -293,6 +296,12 @@ class SimLink:
         with self.swarm.lock:
             return self.swarm.pos[self.i] + self.swarm.estimate_offset[self.i]
 
+    def estimate_velocity(self) -> np.ndarray:
+        """The drone's own velocity estimate: the simulator's velocity (a real Crazyflie's Kalman
+        filter fuses its 1 kHz IMU with extpos; the drift fault shifts the position only)."""
+        with self.swarm.lock:
+            return np.full(3, np.nan) if self.swarm.link_lost[self.i] else self.swarm.vel[self.i].copy()
+
     def alive_at(self) -> float:
         if self._through():
             self.last_packet = max(self.last_packet, self.clock.now() - 0.02)  # telemetry at 50 Hz
@@ -313,10 +322,15 @@ class CflibLink:
         self.cf = Crazyflie(rw_cache=cache)
         self._battery = float("nan")
         self._estimate = np.full(3, np.nan)
+        self._velocity = np.full(3, np.nan)
         self.last_packet = float("-inf")
         self._connected = threading.Event()
         self.cf.connected.add_callback(lambda uri: self._connected.set())
-        self.cf.connection_lost.add_callback(lambda uri, msg: setattr(self, "last_packet", float("-inf")))
+        self.cf.connection_lost.add_callback(self._lost)
+
+    def _lost(self, uri, msg):
+        self.last_packet = float("-inf")
+        self._velocity = np.full(3, np.nan)
 
     def connect(self, timeout_s: float = 5.0):
         self.log.add(self.i, "connect")
@@ -330,16 +344,25 @@ class CflibLink:
         self.cf.param.set_value("kalman.resetEstimation", "1")
         time.sleep(0.1)
         self.cf.param.set_value("kalman.resetEstimation", "0")
-        conf = LogConfig(name="safeswarm", period_in_ms=50)
-        for v in ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z", "pm.vbat"):
-            conf.add_variable(v, "float")
-        self.cf.log.add_config(conf)
-        conf.data_received_cb.add_callback(self._telemetry)
-        conf.start()
+        # A log block holds at most 26 bytes: the estimate (six floats) in one at 50 Hz, twice
+        # the policy's rate, the battery in another.
+        state = LogConfig(name="safeswarm-state", period_in_ms=20)
+        for v in ESTIMATE_VARIABLES:
+            state.add_variable(v, "float")
+        power = LogConfig(name="safeswarm-power", period_in_ms=100)
+        power.add_variable("pm.vbat", "float")
+        for conf, cb in ((state, self._state), (power, self._power)):
+            self.cf.log.add_config(conf)
+            conf.data_received_cb.add_callback(cb)
+            conf.start()
 
-    def _telemetry(self, timestamp, data, conf):
+    def _state(self, timestamp, data, conf):
         self.last_packet = time.monotonic()
-        self._estimate = np.array([data["stateEstimate.x"], data["stateEstimate.y"], data["stateEstimate.z"]])
+        values = np.array([data[v] for v in ESTIMATE_VARIABLES])
+        self._estimate, self._velocity = values[:3], values[3:]
+
+    def _power(self, timestamp, data, conf):
+        self.last_packet = time.monotonic()
         self._battery = float(data["pm.vbat"])
 
     def arm(self):
@@ -382,6 +405,9 @@ class CflibLink:
 
     def estimate(self) -> np.ndarray:
         return self._estimate
+
+    def estimate_velocity(self) -> np.ndarray:
+        return self._velocity
 
     def alive_at(self) -> float:
         return self.last_packet

@@ -47,9 +47,10 @@ simulator (which makes one a period), about ten of 100 Hz motion capture."""
 def _track(history: list, t: float, p: np.ndarray, span: float) -> np.ndarray:
     """Velocity at the newest mocap frame, from a quadratic fitted through the frames of the last
     TRACK_PERIODS × `span` seconds; `history` holds recent (time, position) and is updated in
-    place. The difference of the two newest frames is the average over the last period, half a
-    period late: through the station, `static`'s precision was 0.35 cm worse than the
-    evaluator's with it (docs/deploy.md)."""
+    place. It gives the pads' velocity, and a drone's while its own estimate is not coming in.
+    The difference of the two newest frames is the average over the last period, half a period
+    late: through the station, `static`'s precision was 0.35 cm worse than the evaluator's with
+    it (docs/deploy.md)."""
     if not history or t > history[-1][0]:
         history.append((t, p.copy()))
     while len(history) > 3 and history[1][0] <= t - TRACK_PERIODS * span:
@@ -139,7 +140,9 @@ class GroundStation:
             p = self.mocap.poses.get(d.body)
             if p is not None:
                 pos[i], quat[i], t[i] = p
-                self.state[i].vel = _track(self.state[i].history, p[2], p[0], 1.0 / self.swarm.policy_hz)
+                fitted = _track(self.state[i].history, p[2], p[0], 1.0 / self.swarm.policy_hz)
+                own = np.asarray(self.links[i].estimate_velocity(), float)
+                self.state[i].vel = own if np.all(np.isfinite(own)) else fitted
         return pos, quat, t
 
     # -- sequences ------------------------------------------------------------------------------
