@@ -664,9 +664,11 @@ def test_the_station_flies_the_evaluators_episodes_and_lands_them_as_it_does():
     env = LandingEnv(sc, 3, SafetyConfig())
     s, _ = env.reset_from(keys)
     evaluator = run_episodes(env, resolve("pretrained:static", env), 3, seed=4, progress=False)
-    gaps = []
+    gaps, work = [], np.zeros((2, 2))  # (station, evaluator) x (correction summed, commands changed)
     for k in range(3):
         m = rehearsal.fly(keys[k:k + 1])
+        work += [[m["filter_correction"].sum(), m["filter_changed"].sum()],
+                 [evaluator["filter_correction"][k].sum(), evaluator["filter_changed"][k].sum()]]
         np.testing.assert_array_equal(np.asarray(rehearsal.mirror.s.layout.cyl)[0], np.asarray(s.layout.cyl)[k])
         assert m["success"].all() and evaluator["success"][k].all(), (m["success"], evaluator["success"][k])
         assert np.all(np.abs(m["error"][0] - evaluator["error"][k]) < 0.03), (m["error"], evaluator["error"][k])
@@ -680,6 +682,10 @@ def test_the_station_flies_the_evaluators_episodes_and_lands_them_as_it_does():
     # A drone that meets another by an obstacle may wait there for seconds in one engine and
     # not the other (10.2 against 19.7 s seen): most land within a second of each other.
     assert np.mean(np.asarray(gaps) < 1.0) >= 0.75, gaps
+    # The filter's work is counted alike: the mean change against the command the policy asked,
+    # within the step's reach (it was ten times the evaluator's, counted against the unslewed one).
+    per_change = work[:, 0] / work[:, 1]
+    assert 0.7 < per_change[0] / per_change[1] < 1.3, per_change
 
 
 @pytest.mark.parametrize("argv, needle", [

@@ -74,7 +74,8 @@ def test_a_flight_log_with_a_drone_that_never_landed_draws_its_timeline(tmp_path
     log.start(10.0)
     for k in range(60):
         pos = np.array([[0.1 * i, 0.0, 1.0 - 0.01 * k] for i in range(3)])
-        log.tick(10.0 + k / 25, pos, pos * 0, np.full((3, 3), 0.2), np.full((3, 3), 0.1), np.zeros(3, bool), ["flying"] * 3)
+        log.tick(10.0 + k / 25, pos, pos * 0, np.full((3, 3), 0.2), np.full((3, 3), 0.1), np.zeros(3, bool), ["flying"] * 3,
+                 np.zeros(3), np.zeros(3, bool))
     log.event(11.0, 1, "land", "stale mocap (160 ms old)")
     log.event(12.0, 2, "stop", "link lost (510 ms silent)")
     log.finish([DroneState(touchdown_t=2.3, touchdown_error=0.012, mode="down"), DroneState(mode="landing"),

@@ -67,7 +67,7 @@ class Rehearsal:
         axis 1), landing time counted from the station's first command, a drone landed after
         the time limit (by the station's closing land) not counted as landed."""
         from safeswarm.deploy.clock import SimClock
-        from safeswarm.deploy.flightlog import MODES, FlightLog
+        from safeswarm.deploy.flightlog import COLUMNS, MODES, FlightLog
         from safeswarm.deploy.links import CallLog, SimLink, SimSwarm
         from safeswarm.deploy.mocap import SimMocap
         from safeswarm.deploy.station import FLY, GroundStation
@@ -103,13 +103,12 @@ class Rehearsal:
         m["error"] = np.where(landed, m["error"], np.nan)
         m["time"] = np.where(landed, (np.asarray(sim.s.touchdown_step) - first) / sc.policy_hz, np.nan)
         # The filter's work is the station's (the simulated world flies what it is sent).
-        flying = np.stack([r[6] for r in station.log.rows]) == MODES.index(FLY)
-        changed = np.stack([r[5] for r in station.log.rows]) & flying
-        # Against what the policy asked, brought within the speed limit (as the evaluator's).
-        size = np.linalg.norm(np.stack([r[4] - np.clip(r[3], -sc.max_speed, sc.max_speed) for r in station.log.rows]),
-                              axis=-1)
+        log = dict(zip(COLUMNS, (np.stack(c) for c in zip(*station.log.rows))))
+        flying = log["mode"] == MODES.index(FLY)
+        changed = log["filter_changed"] & flying
         m["flown"], m["filter_changed"] = flying.sum(0)[None], changed.sum(0)[None]
-        m["filter_correction"] = np.where(changed, size, 0.0).sum(0)[None]
+        m["filter_correction"] = np.where(changed, log["filter_correction"], 0.0).sum(0)[None]
+        m["slack_events"] = (log["filter_slack_event"] & flying).sum(0)[None]
         return m
 
 

@@ -16,6 +16,8 @@ from safeswarm.errors import SafeSwarmError
 from safeswarm.files import json_safe, read_npz, write_bytes_atomic, write_text_atomic
 
 MODES = ("flying", "landing", "down", "stopped")
+COLUMNS = ("t", "pos", "pads", "u_nominal", "u", "filter_changed", "mode", "filter_correction", "filter_slack_event")
+"""flight.npz's arrays, one row a policy period (`FlightLog.tick`)."""
 
 
 def interval_stats(times: list[float], period: float) -> dict:
@@ -54,9 +56,13 @@ class FlightLog:
         self.events.append({"t": t - self.t0 if self.t0 else 0.0, "drone": drone, "action": action, "cause": cause,
                             "monotonic": t})
 
-    def tick(self, t, pos, pads, u_nom, u, changed, modes):
+    def tick(self, t, pos, pads, u_nom, u, changed, modes, correction, slack_event):
+        """One policy period: where the drones and pads were, what the policy asked and what the
+        filter sent (whether it changed the command, by how much against the asked command
+        within the step's reach, and whether it gave up a barrier), each drone's mode."""
         self.rows.append((t - self.t0, np.array(pos), np.array(pads), np.array(u_nom), np.array(u),
-                          np.array(changed), np.array([MODES.index(m) for m in modes])))
+                          np.array(changed), np.array([MODES.index(m) for m in modes]), np.array(correction),
+                          np.array(slack_event)))
 
     def snapshot(self, now: float, states) -> None:
         """The log so far, written in the background once every SNAPSHOT_S (skipped while the
@@ -75,9 +81,8 @@ class FlightLog:
 
     def _write(self, rows, events, drones, extra: dict, complete: bool) -> Path:
         self.folder.mkdir(parents=True, exist_ok=True)
-        cols = list(zip(*rows)) if rows else [[]] * 7
-        arrays = {k: np.stack(v) if len(v) else np.zeros((0,)) for k, v in
-                  zip(("t", "pos", "pads", "u_nominal", "u", "filter_changed", "mode"), cols)}
+        cols = list(zip(*rows)) if rows else [[]] * len(COLUMNS)
+        arrays = {k: np.stack(v) if len(v) else np.zeros((0,)) for k, v in zip(COLUMNS, cols)}
         buf = io.BytesIO()
         np.savez(buf, **arrays)
         write_bytes_atomic(self.folder / "flight.npz", buf.getvalue())

@@ -267,7 +267,7 @@ class GroundStation:
                 flying = np.array([st.mode == FLY for st in self.state])
                 u_nom = np.zeros((self.n, 3))
                 u = np.zeros((self.n, 3))
-                changed = np.zeros(self.n, bool)
+                changed, correction, slack = np.zeros(self.n, bool), np.zeros(self.n), np.zeros(self.n, bool)
                 if flying.any():
                     status = np.where(flying, FLYING, LANDED)
                     obs, solids, drones = self.mirror.perceive(pos, vel, quat, pads, pad_vel, status)
@@ -279,11 +279,12 @@ class GroundStation:
                                     pad=pads.astype(np.float32), pad_vel=pad_vel.astype(np.float32), flying=flying,
                                     alpha=None if alpha is None else np.asarray(alpha, np.float32))
                     u, changed = np.asarray(f.u, float), np.asarray(f.changed)
+                    correction, slack = np.asarray(f.correction, float), np.asarray(f.slack_event) & flying
                     for i in np.flatnonzero(flying):
                         self.links[i].send_velocity_world(u[i])
                         # The reference the world's filter would plan from next step.
                         self.state[i].ref = slew(np, self.state[i].ref, u[i], period)
-                self.log.tick(now, pos, pads, u_nom, u, changed, [st.mode for st in self.state])
+                self.log.tick(now, pos, pads, u_nom, u, changed, [st.mode for st in self.state], correction, slack)
                 self.log.snapshot(now, self.state)
                 if all(st.mode == STOPPED or st.motors_off for st in self.state):
                     break
