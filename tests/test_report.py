@@ -83,3 +83,19 @@ def test_a_flight_log_with_a_drone_that_never_landed_draws_its_timeline(tmp_path
     assert main(["report", str(tmp_path / "flight")]) == 0
     for name in ("flight.png", "flight-3d.png"):
         assert mpimg.imread(tmp_path / "flight" / name).shape[0] > 300
+
+
+def test_a_bad_results_folder_or_page_is_one_line_and_the_page_is_kept(tmp_path, capsys):
+    page = tmp_path / "results.md"
+    page.write_text("no markers here\n")
+    (tmp_path / "a.json").write_text("{not json")
+    assert main(["report", "--results", str(tmp_path / "nope")]) == 2
+    assert "no such folder" in capsys.readouterr().err
+    assert main(["report", "--results", str(tmp_path)]) == 2
+    assert "a.json: not a JSON file" in capsys.readouterr().err
+    (tmp_path / "a.json").write_text("{}")  # not an evaluation: skipped
+    assert main(["report", "--results", str(tmp_path), "--into", str(page)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "needs one line" in err and page.read_text() == "no markers here\n"
+    assert main(["report", "--into", str(page)]) == 2
+    assert "--into: only with --results" in capsys.readouterr().err

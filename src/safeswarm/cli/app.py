@@ -27,6 +27,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    import shlex
+
+    args.command_line = "safeswarm " + shlex.join(sys.argv[1:] if argv is None else argv)
     from safeswarm.runtime import configure_jax, usable_cores
 
     cores = usable_cores()

@@ -63,13 +63,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(f"\npaired, {args.policy} vs {args.compare}: {paired_line(summary, other_summary, p)}")
         compared = {**other_summary, "policy": args.compare, "p_values": p}
     if args.json:
+        import datetime
+
         import crazyflow
         import jax
 
         from safeswarm import __version__
 
-        result = {**summary, "scenario": sc.name, "scenario_spec": to_dict(sc), "policy": args.policy,
-                  "safety": args.safety, "backend": args.backend, "workers": args.workers, "seed": args.seed,
+        result = {**summary, "command": args.command_line, "date": datetime.date.today().isoformat(),
+                  "scenario": sc.name, "scenario_spec": to_dict(sc), "policy": args.policy, "safety": args.safety,
+                  "backend": args.backend, "workers": args.workers, "seed": args.seed,
                   "versions": {"safeswarm": __version__, "crazyflow": crazyflow.__version__, "jax": jax.__version__}}
         if compared is not None:
             result["compare"] = compared
