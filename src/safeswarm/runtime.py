@@ -153,6 +153,11 @@ def start_ray(workers: int, address: str | None):
 
     if ray.is_initialized():
         return ray
+    import warnings
+
+    # Ray starts its processes with subprocess (fork, then exec at once: no Python runs in the
+    # child), which JAX, once imported, warns about as if the child went on with its threads.
+    warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
     if address:
         check_answers(address)
