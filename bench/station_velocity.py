@@ -26,13 +26,13 @@ from safeswarm.scenario import load
 
 
 def two_newest(history: list, t: float, p: np.ndarray, span: float) -> np.ndarray:
-    """The station's velocity before: the last `span` seconds' average."""
+    """The station's velocity before: the last `span` seconds' average (and no acceleration)."""
     if not history or t > history[-1][0]:
         history.append((t, p.copy()))
     while len(history) > 2 and history[1][0] <= t - span:
         history.pop(0)
     (t0, p0), (t1, p1) = history[0], history[-1]
-    return (p1 - p0) / (t1 - t0) if t1 > t0 else np.zeros(3)
+    return ((p1 - p0) / (t1 - t0) if t1 > t0 else np.zeros(3)), np.zeros(3)
 
 
 def main() -> int:

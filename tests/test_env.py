@@ -77,6 +77,21 @@ def test_observation_and_state_shapes_and_auto_reset():
     assert ended.all()
 
 
+def test_a_moving_pads_velocity_is_read_ahead_by_its_acceleration():
+    """The actor (and the pad frame's feed-forward) reads a pad's velocity PAD_LEAD_S ahead:
+    its velocity now plus its acceleration times the lead, the world's own closed form."""
+    from safeswarm.env.observation import PAD_LEAD_S, ObsLayout
+
+    env = LandingEnv(load("moving"), 8)
+    s, obs = env.reset(jax.random.PRNGKey(3))
+    for _ in range(10):
+        s, obs, *_ = env.step(s, jnp.zeros((8, env.n_agents, 3)))
+    acc = np.asarray(s.pad_acc)
+    assert np.abs(acc).max() > 0.01  # the pads turn
+    ahead = np.asarray(s.pad_vel) + PAD_LEAD_S * acc
+    np.testing.assert_allclose(np.asarray(obs.local[..., ObsLayout.pad_vel]), ahead, atol=1e-6)
+
+
 def test_pettingzoo_api():
     parallel_api_test(SafeSwarmParallelEnv(load("static")), num_cycles=60)
 

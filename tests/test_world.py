@@ -136,8 +136,11 @@ def test_pads_move_as_specified():
     origin = jnp.zeros((501, 2))
     ones = jnp.ones(501)
     for kind in (LINEAR, CIRCULAR):
-        pos, vel = pad_motion(t, origin, jnp.full(501, kind), 0.25 * ones, 0.6 * ones, 0.3 * ones, 0.1 * ones)
-        pos, vel = np.asarray(pos), np.asarray(vel)
+        pos, vel, acc = pad_motion(t, origin, jnp.full(501, kind), 0.25 * ones, 0.6 * ones, 0.3 * ones, 0.1 * ones)
+        pos, vel, acc = np.asarray(pos), np.asarray(vel), np.asarray(acc)
+        # The acceleration is the velocity's derivative, likewise.
+        np.testing.assert_allclose((vel[2:] - vel[:-2]) / (t[2] - t[0]), acc[1:-1], atol=2e-3)
+        assert np.abs(acc).max() > 0.05
         speed = np.linalg.norm(vel, axis=-1)
         r = np.linalg.norm(pos, axis=-1)
         # The velocity is the position's derivative (central differences, 40 ms apart).

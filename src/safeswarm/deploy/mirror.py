@@ -29,17 +29,20 @@ class Mirror:
         self.s, _ = self.env.reset_from(key)
 
     @partial(jax.jit, static_argnums=0)
-    def _perceive(self, s, pos, vel, quat, pad_pos, pad_vel, status):
+    def _perceive(self, s, pos, vel, quat, pad_pos, pad_vel, pad_acc, status):
         w = self.env.world
         f = lambda x: jnp.asarray(x, jnp.float32)[None]  # noqa: E731
         zero = jnp.zeros_like(f(pos))
         sims, refs = w.with_drones(s, f(pos), f(vel), f(quat), zero, jnp.concatenate([f(pos), f(vel)], -1))
-        s = s.replace(sims=sims, refs=refs, pad_pos=f(pad_pos), pad_vel=f(pad_vel), status=jnp.asarray(status)[None])
+        s = s.replace(sims=sims, refs=refs, pad_pos=f(pad_pos), pad_vel=f(pad_vel), pad_acc=f(pad_acc),
+                      status=jnp.asarray(status)[None])
         obs, view = self.env.perceive(s)
         first = lambda x: x[0]  # noqa: E731
         return obs.local[0], jax.tree.map(first, view.solids), jax.tree.map(first, view.drones)
 
-    def perceive(self, pos, vel, quat, pad_pos, pad_vel, status):
+    def perceive(self, pos, vel, quat, pad_pos, pad_vel, pad_acc, status):
         """Observations (N, obs) and sensed solids/drones (numpy) for drones at pos/vel/quat
-        (N, 3/3/4, quat xyzw) over pads at pad_pos (N, 3, top centre); status (N,) FLYING etc."""
-        return jax.device_get(self._perceive(self.s, pos, vel, quat, pad_pos, pad_vel, np.asarray(status, np.int32)))
+        (N, 3/3/4, quat xyzw) over pads at pad_pos (N, 3, top centre) moving at pad_vel with
+        pad_acc; status (N,) FLYING etc."""
+        return jax.device_get(self._perceive(self.s, pos, vel, quat, pad_pos, pad_vel, pad_acc,
+                                             np.asarray(status, np.int32)))

@@ -44,25 +44,25 @@ TRACK_PERIODS = 2.5
 simulator (which makes one a period), about ten of 100 Hz motion capture."""
 
 
-def _track(history: list, t: float, p: np.ndarray, span: float) -> np.ndarray:
-    """Velocity at the newest mocap frame, from a quadratic fitted through the frames of the last
-    TRACK_PERIODS × `span` seconds; `history` holds recent (time, position) and is updated in
-    place. It gives the pads' velocity, and a drone's while its own estimate is not coming in.
-    The difference of the two newest frames is the average over the last period, half a period
-    late: through the station, `static`'s precision was 0.35 cm worse than the evaluator's with
-    it (docs/deploy.md)."""
+def _track(history: list, t: float, p: np.ndarray, span: float) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity and acceleration at the newest mocap frame, from a quadratic fitted through the
+    frames of the last TRACK_PERIODS × `span` seconds; `history` holds recent (time, position)
+    and is updated in place. It gives the pads' motion, and a drone's velocity while its own
+    estimate is not coming in. The difference of the two newest frames is the average over the
+    last period, half a period late: through the station, `static`'s precision was 0.35 cm worse
+    than the evaluator's with it (docs/deploy.md)."""
     if not history or t > history[-1][0]:
         history.append((t, p.copy()))
     while len(history) > 3 and history[1][0] <= t - TRACK_PERIODS * span:
         history.pop(0)
     if len(history) < 2:
-        return np.zeros(3)
+        return np.zeros(3), np.zeros(3)
     tau = np.array([h[0] for h in history]) - history[-1][0]
     pos = np.stack([h[1] for h in history])
     if len(history) == 2:
-        return (pos[1] - pos[0]) / (tau[1] - tau[0])
+        return (pos[1] - pos[0]) / (tau[1] - tau[0]), np.zeros(3)
     coef = np.linalg.lstsq(np.stack([np.ones_like(tau), tau, tau * tau], 1), pos, rcond=None)[0]
-    return coef[1]
+    return coef[1], 2 * coef[2]
 
 
 def _hold_collector() -> None:
@@ -115,13 +115,13 @@ class GroundStation:
         # Compile the observation program and touch the policy now: a first iteration that
         # compiles would overrun the loop's deadline (and the interlock would land everyone).
         z = np.zeros((self.n, 3))
-        obs, _, _ = self.mirror.perceive(z, z, np.tile([0.0, 0.0, 0.0, 1.0], (self.n, 1)), z, z, np.zeros(self.n))
+        obs, _, _ = self.mirror.perceive(z, z, np.tile([0.0, 0.0, 0.0, 1.0], (self.n, 1)), z, z, z, np.zeros(self.n))
         self.policy(obs)
 
     # -- what the station knows ---------------------------------------------------------------
-    def _pads(self) -> tuple[np.ndarray, np.ndarray]:
-        """Each drone's pad's top centre and its velocity (mocap-tracked pads may move)."""
-        out, vel = np.zeros((self.n, 3)), np.zeros((self.n, 3))
+    def _pads(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each drone's pad's top centre, velocity and acceleration (mocap-tracked pads may move)."""
+        out, vel, acc = np.zeros((self.n, 3)), np.zeros((self.n, 3)), np.zeros((self.n, 3))
         for i, d in enumerate(self.swarm.drones):
             if self.fixed_pads[i] is not None:
                 out[i] = self.fixed_pads[i]
@@ -131,8 +131,9 @@ class GroundStation:
                 out[i] = np.nan
                 continue
             out[i] = (p[0][0], p[0][1], self.pad_top)
-            vel[i] = _track(self.pad_history[i], p[2], p[0], 1.0 / self.swarm.policy_hz) * (1.0, 1.0, 0.0)
-        return out, vel
+            v, a = _track(self.pad_history[i], p[2], p[0], 1.0 / self.swarm.policy_hz)
+            vel[i], acc[i] = v * (1.0, 1.0, 0.0), a * (1.0, 1.0, 0.0)
+        return out, vel, acc
 
     def _drones(self, now: float):
         pos, quat, t = np.zeros((self.n, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (self.n, 1)), np.full(self.n, -np.inf)
@@ -140,7 +141,7 @@ class GroundStation:
             p = self.mocap.poses.get(d.body)
             if p is not None:
                 pos[i], quat[i], t[i] = p
-                fitted = _track(self.state[i].history, p[2], p[0], 1.0 / self.swarm.policy_hz)
+                fitted, _ = _track(self.state[i].history, p[2], p[0], 1.0 / self.swarm.policy_hz)
                 own = np.asarray(self.links[i].estimate_velocity(), float)
                 self.state[i].vel = own if np.all(np.isfinite(own)) else fitted
         return pos, quat, t
@@ -237,7 +238,7 @@ class GroundStation:
             while clock.now() - start < duration_s + LAND_S + 1.0:
                 now = clock.now()
                 pos, quat, mocap_t = self._drones(now)
-                pads, pad_vel = self._pads()
+                pads, pad_vel, pad_acc = self._pads()
                 view = View(now=now, mocap_time=mocap_t, mocap_pos=pos,
                             estimate_pos=np.stack([np.asarray(l.estimate(), float) for l in self.links]),
                             battery_v=np.array([l.battery_v() for l in self.links], float),
@@ -270,7 +271,7 @@ class GroundStation:
                 changed, correction, slack = np.zeros(self.n, bool), np.zeros(self.n), np.zeros(self.n, bool)
                 if flying.any():
                     status = np.where(flying, FLYING, LANDED)
-                    obs, solids, drones = self.mirror.perceive(pos, vel, quat, pads, pad_vel, status)
+                    obs, solids, drones = self.mirror.perceive(pos, vel, quat, pads, pad_vel, pad_acc, status)
                     u_nom, alpha = self.policy(obs)
                     f = filter_step(np, self.safety, self.limits, pos.astype(np.float32), u_nom.astype(np.float32),
                                     Sensed(*(np.asarray(x) for x in solids)), Sensed(*(np.asarray(x) for x in drones)),

@@ -19,7 +19,7 @@ from jax import Array
 
 from safeswarm.env import filter_log
 from safeswarm.env.metrics import EpisodeMetrics, episode_metrics
-from safeswarm.env.observation import ObsLayout, global_state, local_observation, measured
+from safeswarm.env.observation import PAD_LEAD_S, ObsLayout, global_state, local_observation, measured
 from safeswarm.env.reward import RewardTerms, reward_terms
 from safeswarm.safety.barriers import SafetyConfig
 from safeswarm.safety.filter import Filtered, Limits, Sensed, filter_step
@@ -88,7 +88,8 @@ class LandingEnv:
     def observe(self, s: WorldState, g: Geometry, active: Array) -> Observation:
         w = self.world
         pos, vel = w.drone_pos(s), w.drone_vel(s)
-        local = local_observation(self.layout, pos, vel, w.drone_quat(s), self._target(s), s.pad_vel, g)
+        local = local_observation(self.layout, pos, vel, w.drone_quat(s), self._target(s),
+                                  s.pad_vel + PAD_LEAD_S * s.pad_acc, g)
         sensing = self.scenario.sensing
         if sensing.noise > 0:
             # A stream of its own per world, so noise never correlates with the world's dynamics.

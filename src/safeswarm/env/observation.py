@@ -2,7 +2,8 @@
 
 Local observation of drone i, in world-frame axes, physical units (normalising is the learner's
 job), laid out as `ObsLayout` names it:
-  vel (3) | attitude roll, pitch, yaw (3) | pad: landing point minus position (3) | pad_vel (3)
+  vel (3) | attitude roll, pitch, yaw (3) | pad: landing point minus position (3)
+  | pad_vel: the pad's velocity read PAD_LEAD_S ahead (3)
   | height above the floor (1)
   | k nearest solids (cylinders, boxes, pedestrians, other pads): closest point minus position
     (3), their velocity minus own (3), mask (1)
@@ -23,6 +24,12 @@ from safeswarm.world.world import Geometry
 
 SOLID = 7  # features per neighbouring solid or drone
 FINE = 0.2  # m: the scale of the actor's close-up view of its pad
+PAD_LEAD_S = 0.08
+"""s: how far ahead a pad's velocity is read (its velocity plus its acceleration times this).
+The actor's command is its pad's velocity plus its own correction (the pad frame), and a drone
+follows a velocity command about 60 ms late (`python bench/velocity_lag.py`), held over a policy
+period (20 ms late on average): read now, a turning pad's velocity is the one the drone would
+have needed 80 ms ago. Read ahead, the drone keeps pace with the pad's turn instead of chasing it."""
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,9 @@ MOTION_CODES = {"static": STATIC, "linear": LINEAR, "circular": CIRCULAR}
 
 
 def pad_motion(t: Array, origin: Array, kind: Array, speed: Array, amplitude: Array,
-               heading: Array, phase: Array) -> tuple[Array, Array]:
-    """Pad centre (..., 2) and velocity (..., 2) at time `t` (shaped like `kind`, or broadcastable).
+               heading: Array, phase: Array) -> tuple[Array, Array, Array]:
+    """Pad centre, velocity and acceleration (..., 2 each) at time `t` (shaped like `kind`, or
+    broadcastable).
 
     Linear pads swing back and forth along `heading`, `amplitude` either side of `origin`, as a
     sinusoid whose top speed is `speed`: a platform slows down before it turns. (It was a
@@ -29,7 +30,11 @@ def pad_motion(t: Array, origin: Array, kind: Array, speed: Array, amplitude: Ar
     ring = jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=-1)
     circ_pos = origin + amp[..., None] * ring
     circ_vel = speed[..., None] * jnp.stack([-jnp.sin(ang), jnp.cos(ang)], axis=-1)
+    # Both are sinusoids of phase rate speed / amplitude: the acceleration is -(rate^2) times
+    # the offset from the origin.
+    rate2 = (speed / amp)[..., None] ** 2
     k = kind[..., None]
     pos = jnp.where(k == LINEAR, lin_pos, jnp.where(k == CIRCULAR, circ_pos, origin))
     vel = jnp.where(k == LINEAR, lin_vel, jnp.where(k == CIRCULAR, circ_vel, 0.0 * origin))
-    return pos, vel
+    acc = jnp.where((k == LINEAR) | (k == CIRCULAR), -rate2 * (pos - origin), 0.0 * origin)
+    return pos, vel, acc

@@ -43,6 +43,7 @@ class WorldState:
     layout: Layout  # (B, ...)
     pad_pos: Array  # (B, N, 3) centre of each pad's top
     pad_vel: Array  # (B, N, 3)
+    pad_acc: Array  # (B, N, 3)
     crowd: Crowd  # (B, P, ...)
     status: Array  # (B, N) FLYING / LANDED / CRASHED
     hold: Array  # (B, N, 3) where a crashed drone stopped; for a landed one, its offset on the pad
@@ -162,13 +163,13 @@ class World:
             sims.append(set_start(g.default, start, scale[..., 0], g.ctrl_mass))
             refs.append(jnp.concatenate([start, jnp.zeros_like(start)], -1))
         t = jnp.zeros((self.n_worlds, 1))
-        pad_pos, pad_vel = self._pads(layout, t)
+        pad_pos, pad_vel, pad_acc = self._pads(layout, t)
         crowd = Crowd(pos=layout.ped_pos, vel=jnp.zeros_like(layout.ped_pos), goal=layout.ped_goal,
                       speed=layout.ped_speed, timer=jnp.zeros(layout.ped_speed.shape))
         b, n = self.n_worlds, self.n
         state = WorldState(
             sims=tuple(sims), refs=tuple(refs), step=jnp.zeros(b, jnp.int32), layout=layout,
-            pad_pos=pad_pos, pad_vel=pad_vel, crowd=crowd,
+            pad_pos=pad_pos, pad_vel=pad_vel, pad_acc=pad_acc, crowd=crowd,
             status=jnp.zeros((b, n), jnp.int32), hold=jnp.zeros((b, n, 3)),
             events=jnp.zeros((b, n), jnp.int32), touchdown_step=jnp.full((b, n), -1, jnp.int32),
             touchdown_error=jnp.full((b, n), jnp.nan), min_separation=jnp.full((b, n), jnp.inf),
@@ -199,11 +200,13 @@ class World:
         return s.replace(next_layout=next_layout, tick=s.tick + 1)
 
     # -- pieces of a step --------------------------------------------------------------------
-    def _pads(self, layout: Layout, t: Array) -> tuple[Array, Array]:
-        xy, vxy = pad_motion(t, layout.pad_origin, layout.pad_kind, layout.pad_speed,
-                             layout.pad_amplitude, layout.pad_heading, layout.pad_phase)
+    def _pads(self, layout: Layout, t: Array) -> tuple[Array, Array, Array]:
+        """Each pad's top centre, velocity and acceleration at time `t`."""
+        xy, vxy, axy = pad_motion(t, layout.pad_origin, layout.pad_kind, layout.pad_speed,
+                                  layout.pad_amplitude, layout.pad_heading, layout.pad_phase)
         top = jnp.full(xy.shape[:-1] + (1,), self.scenario.pads.height)
-        return jnp.concatenate([xy, top], -1), jnp.concatenate([vxy, jnp.zeros_like(top)], -1)
+        flat = lambda v: jnp.concatenate([v, jnp.zeros_like(top)], -1)  # noqa: E731
+        return jnp.concatenate([xy, top], -1), flat(vxy), flat(axy)
 
     def _discs(self, layout: Layout, crowd: Crowd, pad_pos: Array, pad_vel: Array):
         """All vertical cylinders: static cylinders, pedestrians, pads (centre, radius, top, vel)."""
@@ -332,19 +335,20 @@ class World:
         vel = self._join([d.states.vel for d in sims])
         flew = s.status == FLYING
         sep = self._separation(pos)
-        pad_pos, pad_vel, crowd, key = self._move_scene(s)
+        pad_pos, pad_vel, pad_acc, crowd, key = self._move_scene(s)
         found = self._contacts(s.layout, crowd, pad_pos, pad_vel, pos, sep) if contacts is None else contacts
-        s = self._judge(s, pos, vel, pad_pos, pad_vel, found).replace(pad_pos=pad_pos, pad_vel=pad_vel, crowd=crowd, key=key)
+        s = self._judge(s, pos, vel, pad_pos, pad_vel, found).replace(pad_pos=pad_pos, pad_vel=pad_vel,
+                                                                      pad_acc=pad_acc, crowd=crowd, key=key)
         sims, refs = self._pin_settled(s, sims, refs)
         s = s.replace(sims=sims, refs=refs)
         g = self.geometry(s)
         return self._closest_approach(s, flew, sep, g), g
 
-    def _move_scene(self, s: WorldState) -> tuple[Array, Array, Crowd, Array]:
-        """Pads and pedestrians one step on: (pad_pos, pad_vel, crowd, the next key)."""
+    def _move_scene(self, s: WorldState) -> tuple[Array, Array, Array, Crowd, Array]:
+        """Pads and pedestrians one step on: (pad_pos, pad_vel, pad_acc, crowd, the next key)."""
         sc = self.scenario
         t = ((s.step + 1) / sc.policy_hz)[:, None]
-        pad_pos, pad_vel = self._pads(s.layout, t)
+        pad_pos, pad_vel, pad_acc = self._pads(s.layout, t)
         keys = jax.vmap(lambda k: jax.random.split(k))(s.key)
         disc_c, disc_r = s.layout.cyl[..., :2], s.layout.cyl[..., 2]
         pad_r = jnp.full(pad_pos.shape[:2], sc.pads.radius)
@@ -353,7 +357,7 @@ class World:
                 k, c, sc.pedestrians, sc.dt, jnp.asarray(self.half),
                 jnp.concatenate([dc, pc]), jnp.concatenate([dr, pr]), bx[:, :2], bx[:, 2:4])
         )(keys[:, 1], s.crowd, disc_c, disc_r, pad_pos[..., :2], pad_r, s.layout.box)
-        return pad_pos, pad_vel, crowd, keys[:, 0]
+        return pad_pos, pad_vel, pad_acc, crowd, keys[:, 0]
 
     def _contacts(self, layout: Layout, crowd: Crowd, pad_pos: Array, pad_vel: Array, pos: Array, sep: Array
                   ) -> Contacts:
