@@ -254,7 +254,18 @@ COMMANDS = {
     "report": ["--out"],
     "train": ["--scenario", "--algo", "--safety", "--seed", "--out", "--lr", "--entropy", "--discount", "--epochs",
               "--minibatches", "--patience", "--time-limit", "--action-frame", "--critic", "--set", "--init-actor"],
+    "bench env": ["--scenario", "--worlds", "--drones", "--seconds", "--json"],
+    "bench filter": ["--scenario", "--batch", "--worlds", "--seconds", "--json"],
+    "bench pybullet": ["--scenario", "--drones", "--workers", "--episodes", "--lockstep", "--fast-worlds", "--json"],
+    "bench train": ["--scenario", "--safety", "--worlds", "--devices", "--seconds", "--rounds", "--critic", "--epochs",
+                    "--init-actor", "--target", "--max-updates", "--json"],
+    "bench learn": ["--scenario", "--seeds", "--target", "--max-updates", "--devices", "--safety", "--json"],
+    "sweep": ["--scenario", "--algo", "--seeds", "--vary", "--updates", "--worlds", "--checkpoint-every", "--out",
+              "--workers", "--devices-per-run"],
 }
+DRY = ("bench", "sweep")
+"""Commands fuzzed with --dry-run appended: a valid case is checked whole and says what it would
+run — a benchmark times, a sweep trains, for minutes — and runs nothing."""
 TRAIN_TINY = ["--updates", "1", "--worlds", "8", "--rollout", "4", "--no-curriculum", "--devices", "1", "--quiet"]
 """Appended to every fuzzed `train` (argparse keeps the last of a flag): a valid case trains one
 small update, so that it is work of seconds, not a run."""
@@ -273,6 +284,10 @@ def argument_list(draw):
         argv = [a for a in argv] + ["--episodes", draw(st.sampled_from(["1", "2", "0", "-3", "x"]))]
     if command == "train":
         argv += TRAIN_TINY
+    if command == "sweep":
+        argv[1:1] = ["--out", "sweep"]  # required; a drawn --out comes later and wins
+    if command.startswith(DRY):
+        argv += ["--dry-run"]
     return argv
 
 
@@ -290,7 +305,7 @@ def in_own_folder(argv: list[str]):
 
 
 @pytest.mark.slow
-@settings(FUZZ, max_examples=40)
+@settings(FUZZ, max_examples=60)
 @given(argv=argument_list())
 def test_fuzzed_argument_lists_run_or_are_refused_in_one_line(argv):
     with in_own_folder(argv) as (code, lines, folder):

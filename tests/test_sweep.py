@@ -38,6 +38,15 @@ def test_a_wrong_field_in_any_run_is_one_line_before_anything_is_written(tmp_pat
         assert not (tmp_path / "s").exists()
 
 
+def test_a_dry_run_prints_every_runs_command_and_starts_nothing(tmp_path):
+    p = _cli("sweep", "--scenario", "single", "--seeds", "0", "1", "--vary", "lr=1e-3,3e-4", "--out",
+             str(tmp_path / "s"), "--dry-run")
+    out, _ = p.communicate(timeout=300)
+    commands = [line.strip() for line in out.decode().splitlines() if line.strip().startswith("safeswarm train")]
+    assert p.returncode == 0 and len(commands) == 4 and not (tmp_path / "s").exists()
+    assert all(f"--out {tmp_path / 's'}/single-mappo-lr=" in c for c in commands)
+
+
 TINY = ["--worlds", "16", "--updates", "4", "--checkpoint-every", "1"]
 
 

@@ -16,6 +16,9 @@ def cmd_bench_env(args: argparse.Namespace) -> int:
     sc = load(args.scenario)
     for n in args.drones:
         _check_fits(with_drones(sc, n), max(args.worlds))
+    if _dry(args, f"{len(args.worlds) * len(args.drones)} rows of {sc.name} (worlds {args.worlds} x drones "
+                  f"{args.drones}), {args.seconds:g} s each"):
+        return 0
     rows = []
     print(f"scenario {sc.name}: {sc.policy_hz} Hz policy, {sc.physics_hz} Hz physics, "
           f"{sc.drones.dynamics} dynamics; drone control-steps per second")
@@ -37,6 +40,9 @@ def cmd_bench_pybullet(args: argparse.Namespace) -> int:
 
     sc = load(args.scenario)
     _check_fits(sc, args.fast_worlds, "--fast-worlds")
+    if _dry(args, f"PyBullet on {sc.name}: drones {args.drones} x workers {args.workers} x lockstep {args.lockstep}, "
+                  f"{args.episodes} episodes each"):
+        return 0
     print(f"scenario {sc.name}, APF through the filter, {args.episodes} PyBullet episodes per row; "
           f"policy {sc.policy_hz} Hz, physics {sc.physics_hz} Hz ({sc.substeps} physics steps per control step)")
     rows, same = bench_pybullet(sc, args.drones, args.workers, args.episodes, args.fast_worlds,
@@ -71,6 +77,8 @@ def cmd_bench_filter(args: argparse.Namespace) -> int:
 
     sc = load(args.scenario)
     _check_fits(sc, args.worlds)
+    if _dry(args, f"the QP at batch {args.batch} and {sc.name}'s step at {args.worlds} worlds, {args.seconds:g} s each"):
+        return 0
     rows = sc.sensing.k_obstacles + sc.sensing.k_drones
     qp = bench_qp(args.batch, rows, args.seconds)
     print(f"QP: batch {qp['batch']}, {rows} barrier rows + speed box: {qp['forward_ms']:.1f} ms "
@@ -101,11 +109,14 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
         cfg = replace(cfg, init_actor=str(policy_folder(args.init_actor, "--init-actor")))
         check_init_actor(cfg)
     safety = _safety(args.safety)
+    configs = [(critic, d, e) for critic in args.critic for e in args.epochs or [cfg.epochs] for d in args.devices]
+    if _dry(args, f"MAPPO on {sc.name}: {len(configs)} configurations (critic, devices, epochs) {configs}"
+                  + (f", then training to {args.target:.0%}" if args.target is not None else "")):
+        return 0
     start = f", actor from {args.init_actor}" if args.init_actor else ", fresh policy"
     print(f"training throughput, {sc.name} ({sc.n_drones} drones), MAPPO, safety {args.safety}, "
           f"{cfg.worlds} worlds x {cfg.rollout} steps per update{start}; every configuration timed in "
           f"turns, {args.rounds} round(s) of {args.seconds / args.rounds:.0f} s, median round (best round)", flush=True)
-    configs = [(critic, d, e) for critic in args.critic for e in args.epochs or [cfg.epochs] for d in args.devices]
     rows = bench_throughput(sc, cfg, configs, args.seconds, safety, rounds=args.rounds)
     for r in rows:
         ratio = "" if r is rows[0] else f"  ({r['agent_steps_per_s'] / rows[0]['agent_steps_per_s']:.2f}x)"
@@ -142,6 +153,9 @@ def cmd_bench_learn(args: argparse.Namespace) -> int:
     for sc in scenarios:
         check_feasible(sc)
     cfg = TrainConfig(devices=args.devices, updates=args.max_updates).validate()
+    if _dry(args, f"{len(scenarios) * len(args.seeds)} runs from nothing (scenarios "
+                  f"{[sc.name for sc in scenarios]} x seeds {args.seeds}), at most {cfg.updates} updates each"):
+        return 0
     print(f"wall time from nothing to {args.target:.0%} training success on the scenario itself (mean of 5 "
           f"updates), the default curriculum, {cfg.devices} device(s), at most {cfg.updates} updates", flush=True)
     rows = []
@@ -157,12 +171,20 @@ def cmd_bench_learn(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dry(args: argparse.Namespace, plan: str) -> bool:
+    """With --dry-run (the arguments checked by now): say what would be measured, and that nothing was."""
+    if args.dry_run:
+        print(f"dry run: would measure {plan}; nothing run, nothing written")
+    return args.dry_run
+
+
 def _bench(bsub, name: str, func, what: str, scenario=SCENARIO_ARG, **about) -> argparse.ArgumentParser:
     """One benchmark's parser, with what every benchmark takes: its scenario (`scenario`: that
-    option's settings) and --json, for `what` it prints."""
+    option's settings), --json, for `what` it prints, and --dry-run."""
     p = bsub.add_parser(name, **about)
     p.add_argument("--scenario", **scenario)
     p.add_argument("--json", help=f"also write {what} to this JSON file")
+    p.add_argument("--dry-run", action="store_true", help="check the arguments, say what would be measured, run nothing")
     p.set_defaults(func=func)
     return p
 

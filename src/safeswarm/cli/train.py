@@ -95,6 +95,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     print(f"sweep: {len(runs)} runs under {root} ({len(runs) // len(args.seeds)} grid points x "
           f"{len(args.seeds)} seeds), {args.devices_per_run} device(s) each, on "
           f"{args.ray_address or f'a local Ray cluster of {args.workers} CPUs'} (rerun to resume)", flush=True)
+    if args.dry_run:
+        import shlex
+
+        for r in runs:
+            print("  safeswarm " + shlex.join(r.argv(common, args.devices_per_run)))
+        print("dry run: nothing started, nothing written")
+        return 0
     root.mkdir(parents=True, exist_ok=True)
     outcomes = sweep.execute(runs, common, args.workers, args.devices_per_run, args.ray_address,
                              progress=not args.quiet)
@@ -190,4 +197,5 @@ def add_parsers(sub) -> None:
                     help="CPUs (XLA host devices) each run takes (default: 1)")
     sw.add_argument("--ray-address", help="join this Ray cluster instead of starting a local one")
     sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    sw.add_argument("--dry-run", action="store_true", help="check every run's command, print them, start nothing")
     sw.set_defaults(func=cmd_sweep)
