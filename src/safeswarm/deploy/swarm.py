@@ -48,6 +48,9 @@ class Geofence:
 
 @dataclass(frozen=True)
 class Interlocks:
+    """What makes the station land or stop a drone: each a threshold, and none can be switched
+    off (a NaN or infinite one is refused)."""
+
     stale_mocap_s: float = 0.15
     """A drone whose mocap pose is older than this lands (its extpos feed has stopped)."""
     disagreement_m: float = 0.15
