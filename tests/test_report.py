@@ -93,6 +93,11 @@ def test_a_bad_results_folder_or_page_is_one_line_and_the_page_is_kept(tmp_path,
     assert "no such folder" in capsys.readouterr().err
     assert main(["report", "--results", str(tmp_path)]) == 2
     assert "a.json: not a JSON file" in capsys.readouterr().err
+    (tmp_path / "a.json").write_text('{"success_rate": "most", "episodes": 1, "policy": "p", "scenario": "s", '
+                                     '"seed": 0}')
+    assert main(["report", "--results", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "a.json: not an evaluation" in err
     (tmp_path / "a.json").write_text("{}")  # not an evaluation: skipped
     assert main(["report", "--results", str(tmp_path), "--into", str(page)]) == 2
     err = capsys.readouterr().err

@@ -67,7 +67,7 @@ class Rehearsal:
         axis 1), landing time counted from the station's first command, a drone landed after
         the time limit (by the station's closing land) not counted as landed."""
         from safeswarm.deploy.clock import SimClock
-        from safeswarm.deploy.flightlog import COLUMNS, MODES, FlightLog
+        from safeswarm.deploy.flightlog import MODES, FlightLog, columns
         from safeswarm.deploy.links import CallLog, SimLink, SimSwarm
         from safeswarm.deploy.mocap import SimMocap
         from safeswarm.deploy.station import FLY, GroundStation
@@ -103,7 +103,7 @@ class Rehearsal:
         m["error"] = np.where(landed, m["error"], np.nan)
         m["time"] = np.where(landed, (np.asarray(sim.s.touchdown_step) - first) / sc.policy_hz, np.nan)
         # The filter's work is the station's (the simulated world flies what it is sent).
-        log = dict(zip(COLUMNS, (np.stack(c) for c in zip(*station.log.rows))))
+        log = columns(station.log.rows)
         flying = log["mode"] == MODES.index(FLY)
         changed = log["filter_changed"] & flying
         m["flown"], m["filter_changed"] = flying.sum(0)[None], changed.sum(0)[None]

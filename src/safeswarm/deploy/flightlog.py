@@ -20,6 +20,12 @@ COLUMNS = ("t", "pos", "pads", "u_nominal", "u", "filter_changed", "mode", "filt
 """flight.npz's arrays, one row a policy period (`FlightLog.tick`)."""
 
 
+def columns(rows: list[tuple]) -> dict[str, np.ndarray]:
+    """`FlightLog.rows` as flight.npz's arrays, by COLUMNS (empty arrays for no rows)."""
+    cols = list(zip(*rows)) if rows else [[]] * len(COLUMNS)
+    return {k: np.stack(v) if len(v) else np.zeros((0,)) for k, v in zip(COLUMNS, cols)}
+
+
 def interval_stats(times: list[float], period: float) -> dict:
     """Rate and timing jitter of a stream of call times: p50/p99 of |interval − period|."""
     t = np.asarray(times, float)
@@ -81,10 +87,8 @@ class FlightLog:
 
     def _write(self, rows, events, drones, extra: dict, complete: bool) -> Path:
         self.folder.mkdir(parents=True, exist_ok=True)
-        cols = list(zip(*rows)) if rows else [[]] * len(COLUMNS)
-        arrays = {k: np.stack(v) if len(v) else np.zeros((0,)) for k, v in zip(COLUMNS, cols)}
         buf = io.BytesIO()
-        np.savez(buf, **arrays)
+        np.savez(buf, **columns(rows))
         write_bytes_atomic(self.folder / "flight.npz", buf.getvalue())
         summary = {**self.meta, "complete": complete, "events": events, "drones": drones, **extra}
         write_text_atomic(self.folder / "flight.json", json.dumps(json_safe(summary), indent=2) + "\n")

@@ -280,7 +280,7 @@ class GroundStation:
                                     pad=pads.astype(np.float32), pad_vel=pad_vel.astype(np.float32), flying=flying,
                                     alpha=None if alpha is None else np.asarray(alpha, np.float32))
                     u, changed = np.asarray(f.u, float), np.asarray(f.changed)
-                    correction, slack = np.asarray(f.correction, float), np.asarray(f.slack_event) & flying
+                    correction, slack = np.asarray(f.correction, float), np.asarray(f.slack_event)
                     for i in np.flatnonzero(flying):
                         self.links[i].send_velocity_world(u[i])
                         # The reference the world's filter would plan from next step.

@@ -57,12 +57,8 @@ def _pct(rate, ci) -> str:
     return f"{100 * rate:.1f} % [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
 
 
-def _cm(v) -> str:
-    return "–" if v is None else f"{v:.2f} cm"
-
-
-def _s(v) -> str:
-    return "–" if v is None else f"{v:.2f} s"
+def _value(v, unit: str) -> str:
+    return "–" if v is None else f"{v:.2f} {unit}"
 
 
 def rows(folder: Path) -> list[dict]:
@@ -74,17 +70,26 @@ def rows(folder: Path) -> list[dict]:
     for path in sorted(folder.glob("*.json")):
         try:
             d = json.loads(path.read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
             raise SafeSwarmError(f"{path}: not a JSON file ({e})") from None
         if not _is_evaluation(d):
             continue
-        row = {"file": path.name, "command": command_of(d), "date": date_of(d, path)}
-        out.append({**row, **_figures(d, d)})
-        other = d.get("compare")
-        if isinstance(other, dict) and "success_rate" in other:  # `eval --compare`: the same episodes
-            p = other.get("p_values", {}).get("success_ci95")  # McNemar's, on success
-            paired = "" if not isinstance(p, (int, float)) else f" (paired: success p = {p:.2g})"
-            out.append({**row, "file": f"{path.name}, compared{paired}", **_figures({**d, **other}, other)})
+        try:
+            out.extend(_rows_of(d, path))
+        except (TypeError, ValueError, KeyError, AttributeError) as e:
+            raise SafeSwarmError(f"{path}: not an evaluation `safeswarm eval --json` writes ({e!r})") from None
+    return out
+
+
+def _rows_of(d: dict, path: Path) -> list[dict]:
+    """The file's row, and its `--compare` policy's on the same episodes if it has one."""
+    row = {"file": path.name, "command": command_of(d), "date": date_of(d, path)}
+    out = [{**row, **_figures(d, d)}]
+    other = d.get("compare")
+    if isinstance(other, dict) and "success_rate" in other:
+        p = other.get("p_values", {}).get("success_ci95")  # McNemar's, on success
+        paired = "" if not isinstance(p, (int, float)) else f" (paired: success p = {p:.2g})"
+        out.append({**row, "file": f"{path.name}, compared{paired}", **_figures({**d, **other}, other)})
     return out
 
 
@@ -95,7 +100,7 @@ def _figures(d: dict, m: dict) -> dict:
     other = sum(int(v) for k, v in c.items() if k not in CONTACTS and isinstance(v, (int, float)))
     return {"scenario": d["scenario"], "policy": d["policy"], "safety": d.get("safety", "cbf"),
             "episodes": d["episodes"], "success": _pct(m["success_rate"], m.get("success_ci95")),
-            "precision": _cm(m.get("precision_cm")), "time": _s(m.get("time_s")), "contacts": f"{safe} / {other}"}
+            "precision": _value(m.get("precision_cm"), "cm"), "time": _value(m.get("time_s"), "s"), "contacts": f"{safe} / {other}"}
 
 
 def table(folder: Path) -> str:
