@@ -25,7 +25,7 @@ def _train_setup(args: argparse.Namespace):
     cfg = TrainConfig(algo=args.algo, seed=args.seed, **ALGO_DEFAULTS.get(args.algo, {}))
     overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "epochs", "minibatches",
                                                "action_frame", "checkpoint_every", "devices", "init_actor", "critic", "time_limit",
-                                               "curriculum", "patience", "entropy")
+                                               "curriculum", "patience", "entropy", "actor")
                  if getattr(args, k) is not None}
     if args.discount is not None:
         overrides["gamma"] = args.discount
@@ -155,6 +155,9 @@ def add_parsers(sub) -> None:
                     help="pad: the policy's velocity is relative to its pad's, so it keeps up with moving pads; "
                          "world: the velocity itself; the same on static pads; heading: pad, with the actor's "
                          "view and command turned so that +x points at its pad (default: pad)")
+    tr.add_argument("--actor", choices=["mlp", "attention"],
+                    help="mlp: the actor reads its observation as one vector; attention: its neighbours "
+                         "(solids, drones) as sets pooled by attention, the same in any order (default: mlp)")
     tr.add_argument("--time-limit", choices=["bootstrap", "end"],
                     help="mappo/ippo/marlander: the episode's time limit is a cut-off whose return goes on "
                          "from the value of the state cut off (bootstrap), or the end of the episode (end, as "

@@ -19,7 +19,18 @@ from safeswarm.env.landing_env import LandingEnv
 from safeswarm.env.observation import frame_of, in_frame, velocity_command
 from safeswarm.errors import SafeSwarmError
 from safeswarm.policies import checkpoint
-from safeswarm.policies.networks import ACTION_FRAMES, ACTOR_INPUT, Actor, actor_input, actor_input_size
+from safeswarm.policies.networks import (
+    ACTION_FRAMES,
+    ACTOR_INPUT,
+    ACTORS,
+    EMBED,
+    Actor,
+    actor_input,
+    actor_input_size,
+    attention_pool,
+    groups,
+    shared_row_stats,
+)
 from safeswarm.policies.normalize import RunningStats
 from safeswarm.safety.barriers import N_GAINS
 from safeswarm.scenario.spec import MAX_SPEED_LIMIT
@@ -29,6 +40,10 @@ SQUASH = ("tanh", "clip")
 
 def action_frame(meta: dict) -> str:
     return meta.get("action_frame", "world")  # policies from before the frame was recorded
+
+
+def actor_kind(meta: dict) -> str:
+    return meta.get("actor", "mlp")  # policies from before the attention actor
 
 
 def frame(meta: dict) -> tuple[float, float]:
@@ -55,6 +70,9 @@ def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
         raise SafeSwarmError(f"--policy {folder}: its actor reads {meta.get('actor_input', 'an older input')!r}, "
                              f"this version feeds {ACTOR_INPUT!r}; retrain it")
     # Shapes only: building the template's arrays would compile a few hundred tiny programs.
+    if actor_kind(meta) == "attention" and meta.get("k_obstacles") != env.scenario.sensing.k_obstacles:
+        raise SafeSwarmError(f"--policy {folder}: its attention actor reads {meta.get('k_obstacles')} solids; "
+                             f"scenario {env.scenario.name} senses {env.scenario.sensing.k_obstacles}")
     like = jax.eval_shape(lambda: {
         "actor": LearnedActor.of(meta).network().init(jax.random.key(0), jnp.zeros((1, actor_input_size(env.obs_size)))),
         "obs_stats": RunningStats.create(env.obs_size)})
@@ -91,6 +109,10 @@ def check_meta(folder: Path, meta: dict) -> None:
             bad(field, "a name")
     if meta.get("kind", "policy") != "policy":
         bad("kind", '"policy"')
+    if actor_kind(meta) not in ACTORS:
+        bad("actor", " or ".join(ACTORS))
+    if actor_kind(meta) == "attention" and "k_obstacles" not in meta:
+        bad("k_obstacles", "a whole number >= 1 (an attention actor's groups)")
 
 
 @dataclass(frozen=True)
@@ -103,17 +125,26 @@ class LearnedActor:
     hidden: tuple[int, ...]
     barriernet: bool
     max_speed: float
+    encoder: str = "mlp"
+    k_obstacles: int = 0
 
     @classmethod
     def of(cls, meta: dict) -> "LearnedActor":
-        return cls(tuple(meta["hidden"]), bool(meta["barriernet"]), float(meta["max_speed"]))
+        attention = actor_kind(meta) == "attention"
+        return cls(tuple(meta["hidden"]), bool(meta["barriernet"]), float(meta["max_speed"]),
+                   actor_kind(meta), int(meta["k_obstacles"]) if attention else 0)
+
+    @property
+    def shared_rows(self) -> int | None:
+        return self.k_obstacles if self.encoder == "attention" else None
 
     def network(self) -> Actor:
-        return Actor(self.hidden, extra=N_GAINS if self.barriernet else 0)
+        return Actor(self.hidden, extra=N_GAINS if self.barriernet else 0, encoder=self.encoder,
+                     k_obstacles=self.k_obstacles)
 
     def __call__(self, params: dict, key, obs):
         x = in_frame(jnp, obs, params["frame"])
-        mean, _, logits = self.network().apply(params["actor"], actor_input(params["obs_stats"], x))
+        mean, _, logits = self.network().apply(params["actor"], actor_input(params["obs_stats"], x, self.shared_rows))
         scale = self.max_speed
         v = jnp.where(params["clip"], jnp.clip(mean, -scale, scale), scale * jnp.tanh(mean))
         command = velocity_command(jnp, v, obs, params["frame"], scale)
@@ -142,14 +173,34 @@ def numpy_policy(folder: str | Path, env: LandingEnv):
     not run JAX programs."""
     import numpy as np
 
-    from safeswarm.env.observation import FINE, ObsLayout
+    from safeswarm.env.observation import FINE, SOLID, ObsLayout
 
     tree, meta = read_policy(folder, env)
+    dense = lambda p: (np.asarray(p["kernel"], np.float64), np.asarray(p["bias"], np.float64))
     mlp = tree["actor"]["params"]["MLP_0"]
-    layers = [(np.asarray(mlp[f"Dense_{i}"]["kernel"], np.float64), np.asarray(mlp[f"Dense_{i}"]["bias"], np.float64))
-              for i in range(len(mlp))]
+    layers = [dense(mlp[f"Dense_{i}"]) for i in range(len(mlp))]
     stats = tree["obs_stats"]
-    mean, std = np.asarray(stats.mean, np.float64), np.sqrt(np.asarray(stats.var, np.float64) + 1e-8)
+    mean, var = np.asarray(stats.mean, np.float64), np.asarray(stats.var, np.float64)
+    attention = actor_kind(meta) == "attention"
+    if attention:
+        k_obstacles = int(meta["k_obstacles"])
+        mean, var = shared_row_stats(np, mean, var, mean.shape[0], k_obstacles)
+        enc = tree["actor"]["params"]["NeighbourAttention_0"]
+        own_layer = dense(enc["Dense_0"])
+        group_layers = [(dense(enc[f"Dense_{1 + 2 * g}"]), dense(enc[f"Dense_{2 + 2 * g}"])) for g in range(2)]
+    std = np.sqrt(var + 1e-8)
+
+    def encode(x):
+        """`networks.NeighbourAttention` in numpy."""
+        size = x.shape[-1] - 3
+        e_own = np.tanh(np.concatenate([x[..., :ObsLayout.own], x[..., size:]], -1) @ own_layer[0] + own_layer[1])
+        parts = [e_own]
+        for (start, k), ((w_h, b_h), (w_s, b_s)) in zip(groups(size, k_obstacles), group_layers):
+            rows = x[..., start:start + SOLID * k].reshape(x.shape[:-1] + (k, SOLID))
+            pair = np.concatenate([rows, np.broadcast_to(e_own[..., None, :], rows.shape[:-1] + (EMBED,))], -1)
+            h = np.tanh(pair @ w_h + b_h)
+            parts.append(attention_pool(np, (h @ w_s + b_s)[..., 0], rows[..., -1] > 0.5, h))
+        return np.concatenate(parts, -1)
     scale = float(meta["max_speed"])
     gains = bool(meta["barriernet"])
     clip = meta.get("squash", "tanh") == "clip"
@@ -159,6 +210,8 @@ def numpy_policy(folder: str | Path, env: LandingEnv):
         obs = np.asarray(obs, np.float64)
         seen = in_frame(np, obs, seen_frame)
         x = np.concatenate([np.clip((seen - mean) / std, -10.0, 10.0), np.tanh(seen[..., ObsLayout.pad] / FINE)], -1)
+        if attention:
+            x = encode(x)
         for i, (w, b) in enumerate(layers):
             x = x @ w + b
             if i < len(layers) - 1:

@@ -5,6 +5,12 @@ z ~ N(μ(o), σ), by default relative to the drone's pad (`velocity_command`). R
 so the PPO ratio needs only the Gaussian (the tanh Jacobian is the same under old and new
 parameters); `log_prob` gives the bounded action's own density.
 With BarrierNet the actor also outputs logits for the safety filter's class-K gains.
+
+Two actors (`ACTORS`): `mlp` reads the observation as one vector; `attention` reads the drone's
+own state as a vector and each group of neighbours (solids, drones) as a set — each row embedded
+by one shared layer, the group pooled by attention weights the drone computes from the row and
+its own state — so that what it does is the same whatever order its neighbours come in, and
+its parameters do not depend on how many rows a group holds.
 """
 
 from __future__ import annotations
@@ -17,23 +23,53 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from safeswarm.env.observation import FINE, ObsLayout
+from safeswarm.env.observation import FINE, SOLID, ObsLayout
 
 LOG_2PI = float(np.log(2 * np.pi))
 ACTION_FRAMES = ("pad", "world", "heading")
+ACTORS = ("mlp", "attention")
+EMBED = 64  # width of the attention actor's own-state and neighbour embeddings
 ACTOR_INPUT = "normalised-obs+fine-pad-1"  # recorded with a policy; what `actor_input` computes
 
 
-def actor_input(stats, local: Array) -> Array:
+def actor_input(stats, local: Array, shared_rows: int | None = None) -> Array:
     """What the actor reads: the normalised observation, and the vector to the landing point on
     a fine scale, tanh(d / 0.2 m). Normalised by its spread over the whole flight (metres), a
     centimetre is a few thousandths of a unit; the close-up view makes the last centimetres as
-    visible as the first metres."""
+    visible as the first metres. `shared_rows`: the attention actor's k_obstacles — each
+    neighbour group's rows normalised alike (`shared_row_stats`)."""
+    if shared_rows is not None:
+        mean, var = shared_row_stats(jnp, stats.mean, stats.var, local.shape[-1], shared_rows)
+        stats = stats.replace(mean=mean, var=var)
     return jnp.concatenate([stats(local), jnp.tanh(local[..., ObsLayout.pad] / FINE)], -1)
 
 
 def actor_input_size(obs_size: int) -> int:
     return obs_size + 3
+
+
+def groups(obs_size: int, k_obstacles: int) -> tuple[tuple[int, int], ...]:
+    """(first feature, rows) of each neighbour group in a local observation: solids, drones."""
+    k_drones = (obs_size - ObsLayout.own) // SOLID - k_obstacles
+    return (ObsLayout.own, k_obstacles), (ObsLayout.own + SOLID * k_obstacles, k_drones)
+
+
+def shared_row_stats(xp, mean, var, obs_size: int, k_obstacles: int):
+    """The normaliser's mean and variance with every row of a neighbour group given the group's
+    pooled statistics (the mixture of its rows'), and presence flags passed through as 0 / 1:
+    normalised per slot, the nearest neighbour and the third would be scaled differently and
+    the attention actor's output would depend on their order."""
+    out_m, out_v = [mean[:ObsLayout.own]], [var[:ObsLayout.own]]
+    for start, k in groups(obs_size, k_obstacles):
+        m = mean[start:start + SOLID * k].reshape(k, SOLID)
+        v = var[start:start + SOLID * k].reshape(k, SOLID)
+        pm = m.mean(0)
+        pv = (v + (m - pm) ** 2).mean(0)
+        flag = xp.arange(SOLID) == SOLID - 1
+        pm, pv = xp.where(flag, 0.0, pm), xp.where(flag, 1.0, pv)
+        out_m.append(xp.tile(pm, k))
+        out_v.append(xp.tile(pv, k))
+    return xp.concatenate(out_m), xp.concatenate(out_v)
 
 
 class MLP(nn.Module):
@@ -54,14 +90,54 @@ class MLP(nn.Module):
         return x.reshape(lead + (self.out,))
 
 
+def _rows(x: Array) -> tuple[Array, tuple[int, ...]]:
+    return x.reshape((-1, x.shape[-1])), x.shape[:-1]
+
+
+class NeighbourAttention(nn.Module):
+    """An actor input (..., obs + 3 fine) → own embedding ⊕ one attention-pooled embedding per
+    neighbour group (..., 3 · EMBED). Row j of a group: h_j = tanh(W [row_j, e_own]), weight
+    softmax_j(w·h_j) over the rows present (flag 1), pooled Σ weight_j h_j (0 with none present).
+    Inputs must be normalised with `shared_row_stats`."""
+    k_obstacles: int
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        size = x.shape[-1] - 3
+        own_in = jnp.concatenate([x[..., :ObsLayout.own], x[..., size:]], -1)
+        flat, lead = _rows(own_in)
+        e_own = nn.tanh(nn.Dense(EMBED, kernel_init=nn.initializers.orthogonal(np.sqrt(2)))(flat))
+        parts = [e_own]
+        for start, k in groups(size, self.k_obstacles):
+            rows = x[..., start:start + SOLID * k].reshape((-1, k, SOLID))
+            present = rows[..., -1] > 0.5
+            pair = jnp.concatenate([rows, jnp.broadcast_to(e_own[:, None], (e_own.shape[0], k, EMBED))], -1)
+            h = nn.tanh(nn.Dense(EMBED, kernel_init=nn.initializers.orthogonal(np.sqrt(2)))(
+                pair.reshape((-1, SOLID + EMBED)))).reshape((-1, k, EMBED))
+            score = nn.Dense(1, kernel_init=nn.initializers.orthogonal(0.01))(h.reshape((-1, EMBED))).reshape((-1, k))
+            parts.append(attention_pool(jnp, score, present, h))
+        return jnp.concatenate(parts, -1).reshape(lead + (EMBED * len(parts),))
+
+
+def attention_pool(xp, score, present, h):
+    """Σ_j softmax(score)_j h_j over the rows present; 0 where none is."""
+    s = xp.where(present, score, -1e9)
+    e = xp.exp(s - s.max(-1, keepdims=True)) * present
+    w = e / xp.maximum(e.sum(-1, keepdims=True), 1e-9)
+    return (w[..., None] * h).sum(-2)
+
+
 class Actor(nn.Module):
     hidden: Sequence[int]
     extra: int = 0  # BarrierNet gain logits
     init_log_std: float = -0.5
+    encoder: str = "mlp"
+    k_obstacles: int = 0  # the attention actor's split of its input into groups
 
     @nn.compact
     def __call__(self, obs: Array) -> tuple[Array, Array, Array]:
-        out = MLP(self.hidden, 3 + self.extra)(obs)
+        x = NeighbourAttention(self.k_obstacles)(obs) if self.encoder == "attention" else obs
+        out = MLP(self.hidden, 3 + self.extra)(x)
         log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (3,))
         return out[..., :3], jnp.broadcast_to(log_std, out[..., :3].shape), out[..., 3:]
 

@@ -50,6 +50,10 @@ class TrainConfig:
     value_coef: float = 0.5
     max_grad_norm: float = 0.5
     hidden: tuple[int, ...] = (128, 128)
+    actor: str = "mlp"
+    """mlp: the actor reads its observation as one vector; attention: its neighbours as sets,
+    pooled by attention (`policies.networks.NeighbourAttention`) — the same whatever their
+    order. MAPPO, IPPO and marlander; stored with the policy."""
     init_log_std: float = -0.5
     action_frame: str = "pad"
     """pad: the actor's velocity is relative to its pad's (the drone is sent pad velocity +
@@ -126,6 +130,12 @@ class TrainConfig:
 
         if self.action_frame not in ACTION_FRAMES:
             raise SafeSwarmError(f"action_frame: {self.action_frame!r}; known: {', '.join(ACTION_FRAMES)}")
+        from safeswarm.policies.networks import ACTORS
+
+        if self.actor not in ACTORS:
+            raise SafeSwarmError(f"actor: {self.actor!r}; known: {', '.join(ACTORS)}")
+        if self.actor != "mlp" and self.algo in SINGLE_AGENT:
+            raise SafeSwarmError(f"actor: {self.actor!r} is MAPPO's; rejax's --algo {self.algo} has an MLP actor")
         if not self.hidden or min(self.hidden) < 1:
             raise SafeSwarmError(f"hidden: layer sizes must be >= 1 (got {list(self.hidden)})")
         return self

@@ -31,6 +31,8 @@ def _describe(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None) -> di
 
 
 def refuse_other_actor(folder, meta: dict, cfg: TrainConfig) -> None:
+    if meta.get("actor", "mlp") != cfg.actor:
+        raise SafeSwarmError(f"init_actor {folder}: its actor is {meta.get('actor', 'mlp')!r}; this run's is {cfg.actor!r}")
     if tuple(meta.get("hidden", ())) != tuple(cfg.hidden) or bool(meta.get("barriernet")) != cfg.barriernet:
         raise SafeSwarmError(f"init_actor {folder}: its actor has hidden {meta.get('hidden')} and barriernet "
                              f"{meta.get('barriernet')}; this run needs {list(cfg.hidden)} and {cfg.barriernet}")
@@ -67,6 +69,7 @@ def prepare_folder(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, 
         previous["train"].setdefault("action_frame", "world")
         previous["train"].setdefault("critic", "agent")
         previous["train"].setdefault("time_limit", "bootstrap")  # runs from before the option
+        previous["train"].setdefault("actor", "mlp")
         # Runs from before the curriculum trained on the scenario alone, to the end of their budget.
         for k, v in {"curriculum": False, "gate": 0.9, "gate_window": 5, "patience": 0, "lr_drops": 2}.items():
             previous["train"].setdefault(k, v)
@@ -98,17 +101,30 @@ def resumed_course(out: Path, plan: list[curriculum.Stage], cfg: TrainConfig, me
                              lr_scale=float(meta.get("lr_scale", 1.0)), best=best, finished=meta.get("finished"))
 
 
-def ignoring_unseen_inputs(tree: dict) -> dict:
+def ignoring_unseen_inputs(tree: dict, shared_rows: int | None = None) -> dict:
     """A policy tree ({"actor", "obs_stats"}) made to start a run on a scenario with inputs it
     never saw vary (e.g. obstacles, for a policy learned without any): their running variance
     is ~0, and normalised by it they would arrive as +-10. They start at unit scale, and the
-    first layer starts ignoring them, so the policy flies as it did and learns to use them."""
+    first layer starts ignoring them, so the policy flies as it did and learns to use them.
+    An attention actor (`shared_rows`: its k_obstacles) ignores its own unseen inputs in its
+    own-state layer, and a neighbour group it never saw present in the layer that reads the
+    group's pooled embedding."""
+    from safeswarm.env.observation import SOLID, ObsLayout
+    from safeswarm.policies.networks import EMBED, groups
+
     stats = tree["obs_stats"]
     unseen = stats.var < 1e-6
     stats = stats.replace(mean=jnp.where(unseen, 0.0, stats.mean), var=jnp.where(unseen, 1.0, stats.var))
     actor = jax.tree_util.tree_map(lambda x: x, tree["actor"])
     first = actor["params"]["MLP_0"]["Dense_0"]
-    keep = jnp.concatenate([~unseen, jnp.ones(first["kernel"].shape[0] - unseen.shape[0], bool)])
+    if shared_rows is None:
+        keep = jnp.concatenate([~unseen, jnp.ones(first["kernel"].shape[0] - unseen.shape[0], bool)])
+    else:
+        own = actor["params"]["NeighbourAttention_0"]["Dense_0"]
+        own["kernel"] = own["kernel"] * jnp.concatenate([~unseen[:ObsLayout.own], jnp.ones(3, bool)])[:, None]
+        never = [bool(unseen[start + SOLID - 1:start + SOLID * k:SOLID].all())  # no row's flag ever set
+                 for start, k in groups(unseen.shape[0], shared_rows)]
+        keep = jnp.repeat(jnp.array([True] + [not n for n in never]), EMBED)
     first["kernel"] = first["kernel"] * keep[:, None]
     return {**tree, "actor": actor, "obs_stats": stats}
 

@@ -72,7 +72,10 @@ class MAPPO:
             raise ValueError("MAPPO needs LandingEnv(..., final_obs=True) to bootstrap truncated episodes")
         self.env, self.cfg = env, cfg.validate()
         self.n = env.n_agents
-        self.actor = Actor(cfg.hidden, extra=N_GAINS if cfg.barriernet else 0, init_log_std=cfg.init_log_std)
+        k = env.scenario.sensing.k_obstacles
+        self.actor = Actor(cfg.hidden, extra=N_GAINS if cfg.barriernet else 0, init_log_std=cfg.init_log_std,
+                           encoder=cfg.actor, k_obstacles=k)
+        self.shared_rows = k if cfg.actor == "attention" else None
         self.per_world = cfg.critic == "world"
         self.critic = Critic(cfg.hidden, outputs=self.n if self.per_world else None)
         self.critic_size = (env.obs_size if cfg.algo == "ippo" else
@@ -99,7 +102,7 @@ class MAPPO:
 
     def act(self, params: Params, stats: RunningStats, local: Array, key: Array | None):
         """(z, action, gains) for local observations; key None: the mean action (deterministic)."""
-        mean, log_std, logits = self.actor.apply(params.actor, actor_input(stats, self.actor_obs(local)))
+        mean, log_std, logits = self.actor.apply(params.actor, actor_input(stats, self.actor_obs(local), self.shared_rows))
         z = mean if key is None else mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
         gains = alpha_from_logits(jnp, self.env.safety, logits) if self.cfg.barriernet else None
         action = velocity_command(jnp, self.scale * jnp.tanh(z), local, self.cfg.frame, self.scale)
@@ -261,7 +264,7 @@ class MAPPO:
         batch["adv"] = (batch["adv"] - a_mean) / (a_std + 1e-8)
 
         def loss_fn(params, mb):
-            mean, log_std, _ = self.actor.apply(params.actor, actor_input(obs_stats, mb["local"]))
+            mean, log_std, _ = self.actor.apply(params.actor, actor_input(obs_stats, mb["local"], self.shared_rows))
             logp = gaussian_log_prob(mb["z"], mean, log_std)
             ratio = jnp.exp(logp - mb["logp"])
             surr = jnp.minimum(ratio * mb["adv"], jnp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip) * mb["adv"])

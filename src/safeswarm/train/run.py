@@ -43,7 +43,8 @@ def save_policy(out: Path, algo: MAPPO, learner, sc: Scenario, cfg: TrainConfig,
     meta = {**(extra or {}), "kind": "policy", "scenario": sc.name, "obs_size": algo.env.obs_size,
             "k_obstacles": sc.sensing.k_obstacles, "k_drones": sc.sensing.k_drones,
             "max_speed": sc.max_speed, "hidden": list(cfg.hidden), "barriernet": cfg.barriernet,
-            "algo": cfg.algo, "actor_input": ACTOR_INPUT, "action_frame": cfg.action_frame}
+            "algo": cfg.algo, "actor_input": ACTOR_INPUT, "action_frame": cfg.action_frame,
+            "actor": cfg.actor}
     checkpoint.save(out, "policy", tree, meta)
 
 
@@ -53,7 +54,8 @@ def start_actor_from(folder: Path, learner, env: LandingEnv, cfg: TrainConfig):
 
     tree, meta = read_policy(folder, env)
     refuse_other_actor(folder, meta, cfg)
-    tree = ignoring_unseen_inputs(tree)  # the optimiser starts afresh
+    shared_rows = env.scenario.sensing.k_obstacles if cfg.actor == "attention" else None
+    tree = ignoring_unseen_inputs(tree, shared_rows)  # the optimiser starts afresh
     return learner.replace(params=learner.params.replace(actor=tree["actor"]), obs_stats=tree["obs_stats"])
 
 
@@ -120,7 +122,8 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
                 # The next stage: its own worlds, a fresh critic; the actor flies on.
                 prev = rs.learner
                 env, algo, rs = _stage_runner(plan[course.index], course.index, cfg, safety)
-                carried = ignoring_unseen_inputs({"actor": prev.params.actor, "obs_stats": prev.obs_stats})
+                carried = ignoring_unseen_inputs({"actor": prev.params.actor, "obs_stats": prev.obs_stats},
+                                                 algo.shared_rows)
                 rs = rs.replace(update=jnp.array(u + 1), learner=rs.learner.replace(
                     params=rs.learner.params.replace(actor=carried["actor"]), obs_stats=carried["obs_stats"]))
                 record.advanced(u + 1, course)
