@@ -361,6 +361,18 @@ class Sensing:
 
 
 @dataclass(frozen=True)
+class Aerodynamics:
+    """Forces the rotors' air puts on the drones (`world.aero`: gym-pybullet-drones' models)."""
+    ground_effect: bool = False
+    """More thrust near the surface beneath (floor or pad): up to +27 % at 4 cm, +4 % at 10 cm."""
+    downwash: bool = False
+    """A drone below another is pushed down by the upper one's rotor wash."""
+
+    def validate(self, path: str) -> None:
+        pass  # two switches: any pair of values is a valid scene
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str = "custom"
     arena: Arena = field(default_factory=Arena)
@@ -371,6 +383,7 @@ class Scenario:
     reward: Reward = field(default_factory=Reward)
     landing: Landing = field(default_factory=Landing)
     sensing: Sensing = field(default_factory=Sensing)
+    aerodynamics: Aerodynamics = field(default_factory=Aerodynamics)
     policy_hz: int = 25
     physics_hz: int = 250
     time_limit: float = 30.0
@@ -387,6 +400,7 @@ class Scenario:
         self.reward.validate("reward")
         self.landing.validate("landing")
         self.sensing.validate("sensing")
+        self.aerodynamics.validate("aerodynamics")
         if self.policy_hz < 1:
             _fail("policy_hz", f"must be >= 1 (got {self.policy_hz})")
         if self.physics_hz < 250:

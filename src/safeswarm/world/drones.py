@@ -81,6 +81,15 @@ def hover_rotor_speed(params, mass: Array) -> Array | None:
     return rotor_speed_for(params.rpm2thrust, mass * 9.81 / 4)
 
 
+def rotor_thrust(data) -> Array:
+    """Each drone's total rotor thrust (B, n) N, from its rotor speeds and thrust curve; for
+    models without rotors, its weight (what the thrust is near hover)."""
+    if not hasattr(data.params, "rpm2thrust"):
+        return jnp.ravel(data.params.mass)[0] * 9.81 * jnp.ones(data.states.pos.shape[:-1])
+    c, w = jnp.asarray(data.params.rpm2thrust), data.states.rotor_vel
+    return jnp.sum(c[..., 0] + c[..., 1] * w + c[..., 2] * w * w, -1)
+
+
 def set_start(data, pos: Array, mass_scale: Array, ctrl_mass: float):
     """Put a group's drones at `pos` (B, n, 3), at rest, hovering, with their episode masses."""
     states = data.states

@@ -20,9 +20,10 @@ from flax import struct
 from jax import Array
 
 from safeswarm.scenario.spec import Scenario
+from safeswarm.world import aero
 from safeswarm.world import geometry as geo
 from safeswarm.world.crowd import Crowd, crowd_step
-from safeswarm.world.drones import build_groups, physics_step, set_start, velocity_setpoint
+from safeswarm.world.drones import build_groups, physics_step, rotor_thrust, set_start, velocity_setpoint
 from safeswarm.world.layout import Layout, sample_layouts
 from safeswarm.world.pads import pad_motion
 from safeswarm.world.select import select_worlds
@@ -257,6 +258,7 @@ class World:
 
         def substep(carry, _):
             sims, refs = carry
+            sims = self._aerodynamics(s, sims)
             new_sims, new_refs = [], []
             for g, data, ref, v in zip(self.groups, sims, refs, cmds):
                 ref, setpoint = velocity_setpoint(data.states.pos, ref, v, dt)
@@ -266,6 +268,22 @@ class World:
 
         (sims, refs), _ = jax.lax.scan(substep, (s.sims, s.refs), length=self.scenario.substeps)
         return sims, refs
+
+    def _aerodynamics(self, s: WorldState, sims: tuple) -> tuple:
+        """The groups' states with this physics step's ground effect and downwash as their
+        disturbance force (`world.aero`); unchanged where the scenario has neither."""
+        on = self.scenario.aerodynamics
+        if not (on.ground_effect or on.downwash):
+            return sims
+        pos = self._join([d.states.pos for d in sims])
+        thrust = self._join([rotor_thrust(d) for d in sims])
+        force = jnp.zeros_like(pos)
+        if on.ground_effect:
+            height = aero.surface_below(jnp, pos, s.pad_pos, self.scenario.pads.radius)
+            force = force + aero.ground_effect_force(jnp, thrust, self._join([d.states.quat for d in sims]), height)
+        if on.downwash:
+            force = force + aero.downwash_force(jnp, pos, thrust, s.status == FLYING)
+        return tuple(d.replace(states=d.states.replace(force=f)) for d, f in zip(sims, self._split(force)))
 
     def _pin(self, sims: tuple, refs: tuple, frozen: Array, pos: Array, vel: Array) -> tuple[tuple, tuple]:
         """Overwrite the physics state of landed and crashed drones (they no longer fly)."""
