@@ -89,3 +89,10 @@ def test_aerodynamics_switches_come_from_a_scenario_file_and_bad_values_are_one_
     with pytest.raises(SafeSwarmError, match="no field .aerodynamics.lift."):
         with_fields(fixed(), ["aerodynamics.lift=true"])
     assert replace(fixed(), aerodynamics=Aerodynamics()).validate().aerodynamics.ground_effect is False
+
+
+def test_the_pybullet_engine_refuses_aerodynamics_it_does_not_model():
+    from safeswarm.pybullet.episodes import PybulletEpisodes
+
+    with pytest.raises(SafeSwarmError, match="PyBullet engine does not model them"):
+        PybulletEpisodes(fixed(aerodynamics=Aerodynamics(downwash=True)), None, None)

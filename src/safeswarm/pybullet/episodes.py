@@ -52,6 +52,10 @@ class PybulletEpisodes:
                  lockstep: int = LOCKSTEP):
         if lockstep < 1:
             raise SafeSwarmError(f"lockstep: must be >= 1 (got {lockstep})")
+        on = scenario.aerodynamics
+        if on.ground_effect or on.downwash:
+            raise SafeSwarmError(f"scenario {scenario.name}: aerodynamics (ground effect, downwash) are the fast "
+                                 "simulator's; the PyBullet engine does not model them (use --backend jax)")
         self.sc = scenario
         self.width = 1 if gui else lockstep  # the viewer shows one client
         self.chunk = max(CHUNK, self.width)
