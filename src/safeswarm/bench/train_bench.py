@@ -48,28 +48,32 @@ def throughput_timers(sc: Scenario, cfg: TrainConfig, devices: int, safety: Safe
     return timers
 
 
-def bench_throughput(sc: Scenario, cfg: TrainConfig, configs: list[tuple[str, int, int]], seconds: float,
+def bench_throughput(sc: Scenario, cfg: TrainConfig, configs: list[tuple[str, int, int, str]], seconds: float,
                      safety: SafetyConfig | None, rounds: int = 3) -> list[dict]:
-    """Agent-steps per second of each (critic, devices, epochs) in `configs`, timed in `rounds`
-    rounds, each round timing every configuration in turn for seconds / rounds (the rollout
-    and the learner alone half that each): one row per configuration, figures from the median
-    round, the best round's beside them."""
+    """Agent-steps per second of each (critic, devices, epochs, actor) in `configs`, timed in
+    `rounds` rounds, each round timing every configuration in turn for seconds / rounds (the
+    rollout and the learner alone half that each): one row per configuration, figures from the
+    median round, the best round's beside them."""
     timers, windows = {}, {}
-    for critic, d, epochs in configs:
-        for name, timer in throughput_timers(sc, replace(cfg, critic=critic, epochs=epochs), d, safety).items():
-            timers[critic, d, epochs, name] = timer
-            windows[critic, d, epochs, name] = seconds / rounds / (1 if name == "update_s" else 2)
+    for c in configs:
+        critic, d, epochs, actor = c
+        for name, timer in throughput_timers(sc, replace(cfg, critic=critic, epochs=epochs, actor=actor), d,
+                                             safety).items():
+            timers[c + (name,)] = timer
+            windows[c + (name,)] = seconds / rounds / (1 if name == "update_s" else 2)
     times = in_turns(timers, windows, rounds)
     steps = cfg.worlds * cfg.rollout * sc.n_drones
     rows = []
-    for critic, d, epochs in configs:
-        runs = times[critic, d, epochs, "update_s"]
-        row = {"critic": critic, "devices": d, "epochs": epochs, "worlds": cfg.worlds, "rollout": cfg.rollout,
-               "rounds": rounds, "update_s": median(runs), "update_s_rounds": runs,
-               "agent_steps_per_s": steps / median(runs), "best_agent_steps_per_s": steps / min(runs)}
+    for c in configs:
+        critic, d, epochs, actor = c
+        runs = times[c + ("update_s",)]
+        row = {"critic": critic, "devices": d, "epochs": epochs, "actor": actor, "worlds": cfg.worlds,
+               "drones": sc.n_drones, "rollout": cfg.rollout, "rounds": rounds, "update_s": median(runs),
+               "update_s_rounds": runs, "agent_steps_per_s": steps / median(runs),
+               "best_agent_steps_per_s": steps / min(runs)}
         for name in ("rollout_s", "learn_s"):
-            if (critic, d, epochs, name) in times:
-                row[name] = median(times[critic, d, epochs, name])
+            if c + (name,) in times:
+                row[name] = median(times[c + (name,)])
         rows.append(row)
     return rows
 

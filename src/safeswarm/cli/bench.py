@@ -109,8 +109,9 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
         cfg = replace(cfg, init_actor=str(policy_folder(args.init_actor, "--init-actor")))
         check_init_actor(cfg)
     safety = _safety(args.safety)
-    configs = [(critic, d, e) for critic in args.critic for e in args.epochs or [cfg.epochs] for d in args.devices]
-    if _dry(args, f"MAPPO on {sc.name}: {len(configs)} configurations (critic, devices, epochs) {configs}"
+    configs = [(critic, d, e, a) for critic in args.critic for e in args.epochs or [cfg.epochs] for a in args.actor
+               for d in args.devices]
+    if _dry(args, f"MAPPO on {sc.name}: {len(configs)} configurations (critic, devices, epochs, actor) {configs}"
                   + (f", then training to {args.target:.0%}" if args.target is not None else "")):
         return 0
     start = f", actor from {args.init_actor}" if args.init_actor else ", fresh policy"
@@ -122,12 +123,12 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
         ratio = "" if r is rows[0] else f"  ({r['agent_steps_per_s'] / rows[0]['agent_steps_per_s']:.2f}x)"
         split = (f"; rollout alone {r['rollout_s']:.2f} s, learner alone {r['learn_s']:.2f} s"
                  if "rollout_s" in r else "")
-        print(f"  {r['critic']} critic, {r['devices']} device(s), {r['epochs']} epochs: "
+        print(f"  {r['critic']} critic, {r['actor']} actor, {r['devices']} device(s), {r['epochs']} epochs: "
               f"{r['update_s']:.2f} s per update = {r['agent_steps_per_s']:,.0f} agent-steps/s "
               f"({r['best_agent_steps_per_s']:,.0f})" + ratio + split, flush=True)
     result = {"scenario": sc.name, "safety": args.safety, "init_actor": args.init_actor, "throughput": rows}
     if args.target is not None:
-        tt = time_to_target(sc, replace(cfg, critic=args.critic[0], devices=max(args.devices),
+        tt = time_to_target(sc, replace(cfg, critic=args.critic[0], actor=args.actor[0], devices=max(args.devices),
                                         epochs=configs[0][2], updates=args.max_updates), safety,
                             args.target, progress=not args.quiet)
         result["time_to_target"] = tt
@@ -254,6 +255,8 @@ def add_parsers(sub) -> None:
     bt.add_argument("--epochs", type=_positive_int, nargs="+",
                     help="PPO passes over each rollout to time, each with every critic and device count; "
                          "--target trains with the first (default: train's, 4)")
+    bt.add_argument("--actor", choices=["mlp", "attention"], nargs="+", default=["mlp"],
+                    help="the actors to time, in turns (default: mlp)")
     bt.add_argument("--init-actor", metavar="POLICY",
                     help="start the actor from this policy (pretrained:NAME or a run folder): a trained "
                          "policy's flights make the filter and the resets work as in a real run, which a "
