@@ -11,6 +11,8 @@ from safeswarm.evaluation.record import Recording
 from safeswarm.files import write_atomic
 from safeswarm.world.world import CRASHED, LANDED
 
+LEGEND_DRONES = 8  # drones up to which the 3D figure names each in a legend
+
 
 def _atomic_save(fig_or_anim, path: Path, **kw) -> None:
     save = fig_or_anim.save if hasattr(fig_or_anim, "to_jshtml") else fig_or_anim.savefig
@@ -70,7 +72,11 @@ def plot_3d(rec: Recording, episode: int, path: Path, title: str | None = None) 
     landed = int((status == LANDED).sum())
     ax.set_title(title or f"{rec.meta['scenario']}, episode {episode}: {landed}/{pos.shape[1]} landed, "
                           f"{(t_end - 1) * rec.dt:.1f} s")
-    ax.legend(loc="upper left", fontsize=8)
+    if pos.shape[1] <= LEGEND_DRONES:
+        ax.legend(loc="upper left", fontsize=8)
+    else:  # a legend of dozens of drones covers the scene; the markers say it instead
+        ax.text2D(0.0, 0.98, "o start   ^ landed   x crashed   s flying; each pad in its drone's colour",
+                  transform=ax.transAxes, fontsize=8, va="top")
     fig.tight_layout()
     _atomic_save(fig, path, dpi=110)
     plt.close(fig)
