@@ -30,6 +30,7 @@ from safeswarm.policies.networks import (
     attention_pool,
     groups,
     shared_row_stats,
+    shared_rows,
 )
 from safeswarm.policies.normalize import RunningStats
 from safeswarm.safety.barriers import N_GAINS
@@ -69,10 +70,10 @@ def read_policy(folder: str | Path, env: LandingEnv) -> tuple[dict, dict]:
     if meta.get("actor_input") != ACTOR_INPUT:
         raise SafeSwarmError(f"--policy {folder}: its actor reads {meta.get('actor_input', 'an older input')!r}, "
                              f"this version feeds {ACTOR_INPUT!r}; retrain it")
-    # Shapes only: building the template's arrays would compile a few hundred tiny programs.
     if actor_kind(meta) == "attention" and meta.get("k_obstacles") != env.scenario.sensing.k_obstacles:
         raise SafeSwarmError(f"--policy {folder}: its attention actor reads {meta.get('k_obstacles')} solids; "
                              f"scenario {env.scenario.name} senses {env.scenario.sensing.k_obstacles}")
+    # Shapes only: building the template's arrays would compile a few hundred tiny programs.
     like = jax.eval_shape(lambda: {
         "actor": LearnedActor.of(meta).network().init(jax.random.key(0), jnp.zeros((1, actor_input_size(env.obs_size)))),
         "obs_stats": RunningStats.create(env.obs_size)})
@@ -136,7 +137,7 @@ class LearnedActor:
 
     @property
     def shared_rows(self) -> int | None:
-        return self.k_obstacles if self.encoder == "attention" else None
+        return shared_rows(self.encoder, self.k_obstacles)
 
     def network(self) -> Actor:
         return Actor(self.hidden, extra=N_GAINS if self.barriernet else 0, encoder=self.encoder,

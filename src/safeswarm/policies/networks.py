@@ -48,6 +48,13 @@ def actor_input_size(obs_size: int) -> int:
     return obs_size + 3
 
 
+def shared_rows(actor: str, k_obstacles: int) -> int | None:
+    """What `actor_input` is told for an actor of kind `actor` (`ACTORS`) on a scenario sensing
+    `k_obstacles` solids: attention normalises each neighbour group's rows alike, the MLP each
+    slot on its own (None)."""
+    return k_obstacles if actor == "attention" else None
+
+
 def groups(obs_size: int, k_obstacles: int) -> tuple[tuple[int, int], ...]:
     """(first feature, rows) of each neighbour group in a local observation: solids, drones."""
     k_drones = (obs_size - ObsLayout.own) // SOLID - k_obstacles
@@ -90,10 +97,6 @@ class MLP(nn.Module):
         return x.reshape(lead + (self.out,))
 
 
-def _rows(x: Array) -> tuple[Array, tuple[int, ...]]:
-    return x.reshape((-1, x.shape[-1])), x.shape[:-1]
-
-
 class NeighbourAttention(nn.Module):
     """An actor input (..., obs + 3 fine) → own embedding ⊕ one attention-pooled embedding per
     neighbour group (..., 3 · EMBED). Row j of a group: h_j = tanh(W [row_j, e_own]), weight
@@ -105,8 +108,9 @@ class NeighbourAttention(nn.Module):
     def __call__(self, x: Array) -> Array:
         size = x.shape[-1] - 3
         own_in = jnp.concatenate([x[..., :ObsLayout.own], x[..., size:]], -1)
-        flat, lead = _rows(own_in)
-        e_own = nn.tanh(nn.Dense(EMBED, kernel_init=nn.initializers.orthogonal(np.sqrt(2)))(flat))
+        lead = own_in.shape[:-1]
+        e_own = nn.tanh(nn.Dense(EMBED, kernel_init=nn.initializers.orthogonal(np.sqrt(2)))(
+            own_in.reshape((-1, own_in.shape[-1]))))
         parts = [e_own]
         for start, k in groups(size, self.k_obstacles):
             rows = x[..., start:start + SOLID * k].reshape((-1, k, SOLID))

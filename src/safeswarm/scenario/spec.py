@@ -368,9 +368,6 @@ class Aerodynamics:
     downwash: bool = False
     """A drone below another is pushed down by the upper one's rotor wash."""
 
-    def validate(self, path: str) -> None:
-        pass  # two switches: any pair of values is a valid scene
-
 
 @dataclass(frozen=True)
 class Scenario:
@@ -400,7 +397,6 @@ class Scenario:
         self.reward.validate("reward")
         self.landing.validate("landing")
         self.sensing.validate("sensing")
-        self.aerodynamics.validate("aerodynamics")
         if self.policy_hz < 1:
             _fail("policy_hz", f"must be >= 1 (got {self.policy_hz})")
         if self.physics_hz < 250:

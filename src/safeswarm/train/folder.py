@@ -31,8 +31,10 @@ def _describe(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None) -> di
 
 
 def refuse_other_actor(folder, meta: dict, cfg: TrainConfig) -> None:
-    if meta.get("actor", "mlp") != cfg.actor:
-        raise SafeSwarmError(f"init_actor {folder}: its actor is {meta.get('actor', 'mlp')!r}; this run's is {cfg.actor!r}")
+    from safeswarm.policies.learned import actor_kind
+
+    if actor_kind(meta) != cfg.actor:
+        raise SafeSwarmError(f"init_actor {folder}: its actor is {actor_kind(meta)!r}; this run's is {cfg.actor!r}")
     if tuple(meta.get("hidden", ())) != tuple(cfg.hidden) or bool(meta.get("barriernet")) != cfg.barriernet:
         raise SafeSwarmError(f"init_actor {folder}: its actor has hidden {meta.get('hidden')} and barriernet "
                              f"{meta.get('barriernet')}; this run needs {list(cfg.hidden)} and {cfg.barriernet}")

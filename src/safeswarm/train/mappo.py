@@ -26,6 +26,7 @@ from safeswarm.policies.networks import (
     actor_input_size,
     entropy,
     gaussian_log_prob,
+    shared_rows,
     squashed_entropy,
 )
 from safeswarm.policies.normalize import RunningStats
@@ -75,7 +76,7 @@ class MAPPO:
         k = env.scenario.sensing.k_obstacles
         self.actor = Actor(cfg.hidden, extra=N_GAINS if cfg.barriernet else 0, init_log_std=cfg.init_log_std,
                            encoder=cfg.actor, k_obstacles=k)
-        self.shared_rows = k if cfg.actor == "attention" else None
+        self.shared_rows = shared_rows(cfg.actor, k)
         self.per_world = cfg.critic == "world"
         self.critic = Critic(cfg.hidden, outputs=self.n if self.per_world else None)
         self.critic_size = (env.obs_size if cfg.algo == "ippo" else

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from safeswarm.env.landing_env import LandingEnv
 from safeswarm.errors import SafeSwarmError
 from safeswarm.policies import checkpoint
-from safeswarm.policies.networks import ACTOR_INPUT
+from safeswarm.policies.networks import ACTOR_INPUT, shared_rows
 from safeswarm.safety.barriers import SafetyConfig
 from safeswarm.scenario.spec import Scenario
 from safeswarm.train import curriculum
@@ -54,8 +54,8 @@ def start_actor_from(folder: Path, learner, env: LandingEnv, cfg: TrainConfig):
 
     tree, meta = read_policy(folder, env)
     refuse_other_actor(folder, meta, cfg)
-    shared_rows = env.scenario.sensing.k_obstacles if cfg.actor == "attention" else None
-    tree = ignoring_unseen_inputs(tree, shared_rows)  # the optimiser starts afresh
+    # The optimiser starts afresh.
+    tree = ignoring_unseen_inputs(tree, shared_rows(cfg.actor, env.scenario.sensing.k_obstacles))
     return learner.replace(params=learner.params.replace(actor=tree["actor"]), obs_stats=tree["obs_stats"])
 
 
