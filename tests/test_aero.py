@@ -96,3 +96,16 @@ def test_the_pybullet_engine_refuses_aerodynamics_it_does_not_model():
 
     with pytest.raises(SafeSwarmError, match="PyBullet engine does not model them"):
         PybulletEpisodes(fixed(aerodynamics=Aerodynamics(downwash=True)), None, None)
+
+
+def test_without_rotors_a_drones_thrust_is_its_own_episode_weight():
+    from safeswarm.world.drones import rotor_thrust
+
+    sc = fixed(n=2, starts=((0.0, 0.0, 1.0), (1.0, 0.0, 1.0)), pads=((1.5, 1.5), (-1.5, 1.5)))
+    sc = replace(sc, drones=replace(sc.drones, dynamics="so_rpy", mass_jitter=0.2)).validate()
+    world = World(sc, 3)
+    s = world.reset(jax.random.key(1))
+    thrust = world._join([rotor_thrust(d) for d in s.sims])
+    masses = np.asarray(world.masses(s))
+    assert np.unique(masses).size > 1  # the episode masses differ: the check can tell them apart
+    np.testing.assert_allclose(np.asarray(thrust), masses * 9.81, rtol=1e-6)

@@ -364,7 +364,8 @@ class Sensing:
 class Aerodynamics:
     """Forces the rotors' air puts on the drones (`world.aero`: gym-pybullet-drones' models)."""
     ground_effect: bool = False
-    """More thrust near the surface beneath (floor or pad): up to +27 % at 4 cm, +4 % at 10 cm."""
+    """More thrust near the surface beneath (floor or pad): +27 % at 3.8 cm and below, +15 % at
+    5 cm, +4 % at 10 cm."""
     downwash: bool = False
     """A drone below another is pushed down by the upper one's rotor wash."""
 

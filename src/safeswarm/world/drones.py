@@ -81,11 +81,17 @@ def hover_rotor_speed(params, mass: Array) -> Array | None:
     return rotor_speed_for(params.rpm2thrust, mass * 9.81 / 4)
 
 
+def group_masses(data) -> Array:
+    """Each drone's mass this episode (B, n) in kg, of one group."""
+    lead = data.states.pos.shape[:2]
+    return jnp.broadcast_to(jnp.reshape(data.params.mass, lead + (-1,))[..., 0], lead)
+
+
 def rotor_thrust(data) -> Array:
     """Each drone's total rotor thrust (B, n) N, from its rotor speeds and thrust curve; for
     models without rotors, its weight (what the thrust is near hover)."""
     if not hasattr(data.params, "rpm2thrust"):
-        return jnp.ravel(data.params.mass)[0] * 9.81 * jnp.ones(data.states.pos.shape[:-1])
+        return group_masses(data) * 9.81
     c, w = jnp.asarray(data.params.rpm2thrust), data.states.rotor_vel
     return jnp.sum(c[..., 0] + c[..., 1] * w + c[..., 2] * w * w, -1)
 

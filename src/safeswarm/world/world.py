@@ -23,7 +23,14 @@ from safeswarm.scenario.spec import Scenario
 from safeswarm.world import aero
 from safeswarm.world import geometry as geo
 from safeswarm.world.crowd import Crowd, crowd_step
-from safeswarm.world.drones import build_groups, physics_step, rotor_thrust, set_start, velocity_setpoint
+from safeswarm.world.drones import (
+    build_groups,
+    group_masses,
+    physics_step,
+    rotor_thrust,
+    set_start,
+    velocity_setpoint,
+)
 from safeswarm.world.layout import Layout, sample_layouts
 from safeswarm.world.pads import pad_motion
 from safeswarm.world.select import select_worlds
@@ -340,8 +347,7 @@ class World:
 
     def masses(self, s: WorldState) -> Array:
         """Each drone's mass this episode (B, N) in kg."""
-        return self._join([jnp.broadcast_to(jnp.reshape(d.params.mass, d.states.pos.shape[:2] + (-1,))[..., 0],
-                                            d.states.pos.shape[:2]) for d in s.sims])
+        return self._join([group_masses(d) for d in s.sims])
 
     def settle(self, s: WorldState, sims: tuple, refs: tuple, contacts: "Contacts | None" = None
                ) -> tuple[WorldState, Geometry]:
