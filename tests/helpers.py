@@ -32,12 +32,6 @@ def fixed(n: int = 1, starts=((0.0, 0.0, 1.0),), pads=((1.5, 1.5),), cylinders=(
 
 def place_drone(world, s, i: int, xyz):
     """Move drone i (scenario order) of every world to `xyz`, at rest."""
-    sims, refs = list(s.sims), list(s.refs)
-    for gi, g in enumerate(world.groups):
-        for local, idx in enumerate(g.index):
-            if idx == i:
-                st = sims[gi].states
-                pos = st.pos.at[:, local].set(jnp.asarray(xyz))
-                sims[gi] = sims[gi].replace(states=st.replace(pos=pos, vel=st.vel.at[:, local].set(0.0)))
-                refs[gi] = refs[gi].at[:, local, :3].set(jnp.asarray(xyz)).at[:, local, 3:].set(0.0)
-    return s.replace(sims=tuple(sims), refs=tuple(refs))
+    st = s.sim.states
+    st = st.replace(pos=st.pos.at[:, i].set(jnp.asarray(xyz)), vel=st.vel.at[:, i].set(0.0))
+    return s.replace(sim=s.sim.replace(states=st), ref=s.ref.at[:, i, :3].set(jnp.asarray(xyz)).at[:, i, 3:].set(0.0))

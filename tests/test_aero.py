@@ -27,7 +27,7 @@ def _world(n=1, starts=((0.0, 0.0, 1.0),), pads=((1.5, 1.5),), **aero):
 
 
 def _force(world, s):
-    return np.asarray(world._join([d.states.force for d in world._aerodynamics(s, s.sims)]))[0]
+    return np.asarray(world._aerodynamics(s, s.sim).states.force)[0]
 
 
 def _weight(world, s):
@@ -105,7 +105,7 @@ def test_without_rotors_a_drones_thrust_is_its_own_episode_weight():
     sc = replace(sc, drones=replace(sc.drones, dynamics="so_rpy", mass_jitter=0.2)).validate()
     world = World(sc, 3)
     s = world.reset(jax.random.key(1))
-    thrust = world._join([rotor_thrust(d) for d in s.sims])
+    thrust = rotor_thrust(s.sim)
     masses = np.asarray(world.masses(s))
     assert np.unique(masses).size > 1  # the episode masses differ: the check can tell them apart
     np.testing.assert_allclose(np.asarray(thrust), masses * 9.81, rtol=1e-6)

@@ -276,3 +276,35 @@ def test_geometry_ahead_takes_the_closest_point_afresh_from_where_the_drone_will
     assert clearance == pytest.approx(np.hypot(0.3, 0.5) - 0.2, abs=1e-5)
     now = world.geometry(s)
     np.testing.assert_allclose(g.drone_vec[0, 0, 1], now.drone_vec[0, 0, 1] - shift[0, 0], atol=1e-6)
+
+
+def test_a_mixed_swarm_is_one_pipeline_and_each_drone_flies_as_its_own_model_would():
+    """Four crazyflow models in one swarm, flown by one vmapped pipeline: each drone's path is
+    the one a swarm of only its model flies from the same start (and the models' paths differ,
+    so a drone flown with another model's parameters would be caught)."""
+    from safeswarm.world.drones import MIXED, make_sim
+
+    models = ("cf2x_L250", "cf2x_P250", "cf2x_T350", "cf21B_500")
+    starts = [(-1.5 + i, -1.0, 1.0) for i in range(4)]
+    pads = [(-1.5 + i, 1.5) for i in range(4)]
+    base = fixed(n=4, starts=starts, pads=pads)
+    cmd = jnp.broadcast_to(jnp.array([0.8, 0.3, 0.4]), (2, 4, 3))
+
+    def path(models):
+        sc = replace(base, drones=replace(base.drones, models=models)).validate()
+        world = World(sc, 2)
+        s, out = world.reset(jax.random.key(0)), []
+        for _ in range(15):
+            s, _ = world.step(s, cmd)
+            out.append(np.asarray(world.drone_pos(s))[0])
+        return world, np.stack(out)  # (steps, drone, 3)
+
+    world, mixed = path(models)
+    assert world.drones.model == MIXED
+    alone = [path((m,))[1] for m in models]
+    for i in range(4):
+        np.testing.assert_allclose(mixed[:, i], alone[i][:, i], atol=2e-5)
+    spread = max(np.abs(alone[0][:, 0] - alone[j][:, 0]).max() for j in range(1, 4))
+    assert spread > 1e-3, spread
+    nominal = [float(np.ravel(make_sim(m, "first_principles", 1, 1, 500).data.params.mass)[0]) for m in models]
+    np.testing.assert_allclose(np.asarray(world.masses(world.reset(jax.random.key(0))))[0], nominal, rtol=1e-6)

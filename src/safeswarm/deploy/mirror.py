@@ -33,8 +33,8 @@ class Mirror:
         w = self.env.world
         f = lambda x: jnp.asarray(x, jnp.float32)[None]  # noqa: E731
         zero = jnp.zeros_like(f(pos))
-        sims, refs = w.with_drones(s, f(pos), f(vel), f(quat), zero, jnp.concatenate([f(pos), f(vel)], -1))
-        s = s.replace(sims=sims, refs=refs, pad_pos=f(pad_pos), pad_vel=f(pad_vel), pad_acc=f(pad_acc),
+        sim, ref = w.with_drones(s, f(pos), f(vel), f(quat), zero, jnp.concatenate([f(pos), f(vel)], -1))
+        s = s.replace(sim=sim, ref=ref, pad_pos=f(pad_pos), pad_vel=f(pad_vel), pad_acc=f(pad_acc),
                       status=jnp.asarray(status)[None])
         obs, view = self.env.perceive(s)
         first = lambda x: x[0]  # noqa: E731

@@ -102,8 +102,8 @@ class PybulletEpisodes:
         f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         quat = f32(quat)
         ang_vel = Rotation.from_quat(quat).inv().apply(f32(ang_vel_world))  # crazyflow keeps body rates
-        sims, refs = w.with_drones(s, f32(pos), f32(vel), quat, ang_vel, f32(ref))
-        s, g = w.settle(s, sims, refs, Contacts(*(jnp.asarray(t) for t in touched)))
+        sim, ref = w.with_drones(s, f32(pos), f32(vel), quat, ang_vel, f32(ref))
+        s, g = w.settle(s, sim, ref, Contacts(*(jnp.asarray(t) for t in touched)))
         zero = jnp.zeros_like(correction)
         filtered = Filtered(u=zero, changed=jnp.asarray(changed), correction=f32(correction),
                             infeasible=zero > 0, slack=zero, slack_event=jnp.asarray(slack_event))

@@ -1,8 +1,9 @@
 """The drones: crazyflow's dynamics and onboard Mellinger controller, commanded by velocity.
 
-A swarm may mix crazyflow models. crazyflow simulates one model per `Sim`, so the swarm is split
-into groups of one model each, every group a crazyflow pipeline of its own; the world gathers the
-groups back into scenario order, so drone i is always the scenario's drone i.
+A swarm may mix crazyflow models. crazyflow builds one model per `Sim`; a mixed swarm is flown by
+one pipeline all the same, vmapped over the drones with each drone's own model parameters (the
+models of one dynamics have parameters of the same shapes), so a swarm of four models costs one
+computation over all its drones, not four.
 
 A world-frame velocity command is tracked the way a Crazyflie's high-level setpoint would be:
 the full-state setpoint carries a reference velocity that slews toward the command at a bounded
@@ -69,9 +70,11 @@ def make_sim(model: str, dynamics: str, n_worlds: int, n_drones: int, freq: int)
 
 
 def rotor_speed_for(rpm2thrust, thrust, xp=jnp):
-    """Rotor speed (RPM) at which one rotor of thrust curve [k0, k1, k2] gives `thrust` (N)."""
-    c = xp.ravel(xp.asarray(rpm2thrust))
-    return (-c[1] + xp.sqrt(c[1] ** 2 - 4 * c[2] * (c[0] - thrust))) / (2 * c[2])
+    """Rotor speed (RPM) at which one rotor of thrust curve [k0, k1, k2] (the last axis; leading
+    axes per drone) gives `thrust` (N)."""
+    c = xp.asarray(rpm2thrust)
+    k0, k1, k2 = c[..., 0], c[..., 1], c[..., 2]
+    return (-k1 + xp.sqrt(k1 ** 2 - 4 * k2 * (k0 - thrust))) / (2 * k2)
 
 
 def hover_rotor_speed(params, mass: Array) -> Array | None:
@@ -81,8 +84,8 @@ def hover_rotor_speed(params, mass: Array) -> Array | None:
     return rotor_speed_for(params.rpm2thrust, mass * 9.81 / 4)
 
 
-def group_masses(data) -> Array:
-    """Each drone's mass this episode (B, n) in kg, of one group."""
+def drone_masses(data) -> Array:
+    """Each drone's mass this episode (B, n) in kg."""
     lead = data.states.pos.shape[:2]
     return jnp.broadcast_to(jnp.reshape(data.params.mass, lead + (-1,))[..., 0], lead)
 
@@ -91,16 +94,17 @@ def rotor_thrust(data) -> Array:
     """Each drone's total rotor thrust (B, n) N, from its rotor speeds and thrust curve; for
     models without rotors, its weight (what the thrust is near hover)."""
     if not hasattr(data.params, "rpm2thrust"):
-        return group_masses(data) * 9.81
+        return drone_masses(data) * 9.81
     c, w = jnp.asarray(data.params.rpm2thrust), data.states.rotor_vel
     return jnp.sum(c[..., 0] + c[..., 1] * w + c[..., 2] * w * w, -1)
 
 
-def set_start(data, pos: Array, mass_scale: Array, ctrl_mass: float):
-    """Put a group's drones at `pos` (B, n, 3), at rest, hovering, with their episode masses."""
+def set_start(data, pos: Array, mass_scale: Array, ctrl_mass, nominal_mass):
+    """Put the drones at `pos` (B, n, 3), at rest, hovering, with their episode masses
+    (`nominal_mass` times `mass_scale`, (B, n)); `ctrl_mass` and `nominal_mass` are a float for
+    one model, one value per drone for a mixed swarm (`SwarmPhysics`)."""
     states = data.states
-    nominal = jnp.ravel(data.params.mass)[0]
-    mass = nominal * mass_scale[..., None]
+    mass = (jnp.asarray(nominal_mass, jnp.float32) * mass_scale)[..., None]
     rpm = hover_rotor_speed(data.params, mass)
     states = states.replace(
         pos=pos,
@@ -110,7 +114,7 @@ def set_start(data, pos: Array, mass_scale: Array, ctrl_mass: float):
         rotor_vel=states.rotor_vel if rpm is None else jnp.broadcast_to(rpm, states.rotor_vel.shape),
     )
     sp = dict(data.controls.state.params)
-    sp["mass"] = jnp.full_like(jnp.asarray(sp["mass"], dtype=jnp.float32), ctrl_mass)
+    sp["mass"] = jnp.broadcast_to(jnp.asarray(ctrl_mass, jnp.float32), jnp.shape(sp["mass"]))
     state_ctrl = data.controls.state.replace(params=sp)
     return data.replace(
         states=states,
@@ -140,13 +144,22 @@ def velocity_setpoint(pos: Array, ref: Array, vel_cmd: Array, dt: float) -> tupl
     return jnp.concatenate([ref_pos, vel], -1), cmd
 
 
+MIXED = "mixed"  # SwarmPhysics.model of a swarm of several models
+
+
 @dataclass(frozen=True)
-class DroneGroup:
-    model: str
-    index: np.ndarray  # positions of this group's drones in the swarm
-    ctrl_mass: float  # the controller's thrust feed-forward mass, trimmed to hover
-    step_fns: tuple  # crazyflow pipeline stages of one physics step
+class SwarmPhysics:
+    """The one crazyflow pipeline that flies a swarm: crazyflow's own step over (B, n) for one
+    model; for a mixed swarm the same pipeline vmapped over the drones, each drone's model
+    parameters stacked along a leading axis (`axes`: how each SimData leaf is mapped)."""
+
+    model: str  # the crazyflow model, or MIXED
+    ctrl_mass: object  # the controller's thrust feed-forward mass, trimmed to hover (float, or (n,))
+    nominal_mass: object  # the model's mass (float, or (n,))
+    step_fns: tuple  # (name, function) of crazyflow's pipeline stages of one physics step
     default: object  # crazyflow SimData for (B, n) at the default state
+    axes: object = None  # mixed: the vmap axis of each SimData leaf (1: world-batched, 0: per drone)
+    rotor_limits: tuple = ()  # mixed: each drone's rotor command limits (lower (n,), upper (n,))
 
 
 def _trim_path(model: str, dynamics: str, freq: int) -> str:
@@ -173,7 +186,7 @@ def trimmed_controller_mass(model: str, dynamics: str, freq: int) -> float:
     nominal = float(np.ravel(sim.data.params.mass)[0])
     candidates = nominal * np.linspace(0.6, 1.6, n)
     pos = jnp.zeros((n, 1, 3)).at[..., 2].set(1.0)
-    data = set_start(sim.data, pos, jnp.ones((n, 1)), 0.0)
+    data = set_start(sim.data, pos, jnp.ones((n, 1)), 0.0, nominal)
     sp = dict(data.controls.state.params)
     sp["mass"] = jnp.asarray(candidates, jnp.float32).reshape(n, 1, 1)
     data = data.replace(controls=data.controls.replace(state=data.controls.state.replace(params=sp)))
@@ -191,20 +204,84 @@ def trimmed_controller_mass(model: str, dynamics: str, freq: int) -> float:
     return ctrl_mass
 
 
-def build_groups(models: list[str], dynamics: str, n_worlds: int, freq: int) -> tuple[DroneGroup, ...]:
-    groups = []
-    for model in dict.fromkeys(models):
-        index = np.array([i for i, m in enumerate(models) if m == model])
-        sim = make_sim(model, dynamics, n_worlds, len(index), freq)
-        groups.append(DroneGroup(model=model, index=index,
-                                 ctrl_mass=trimmed_controller_mass(model, dynamics, freq),
-                                 step_fns=tuple(sim.step_pipeline.values()), default=sim.data))
-    return tuple(groups)
+def _leaf_axis(path, _leaf) -> int:
+    """How a mixed group's SimData leaf is vmapped over the drones: 1, world-batched (B, n, ...),
+    as states and controller memories are; 0, a model parameter stacked per drone (n, ...); -1,
+    shared by every drone (the step counters, the core)."""
+    keys = [getattr(k, "name", getattr(k, "key", None)) for k in path]
+    if keys[0] == "core" or keys[-1] == "steps":
+        return -1
+    if keys[0] == "params" and keys[-1] == "mass":
+        return 1  # each world's episode masses, (B, n, 1) once `set_start` has drawn them
+    return 0 if "params" in keys else 1
 
 
-def physics_step(group: DroneGroup, data, cmd: Array):
-    """One crazyflow physics step of a group under the full-state setpoint `cmd`."""
+def _mixed(models: list[str], dynamics: str, n_worlds: int, freq: int) -> SwarmPhysics:
+    from crazyflow.sim.sim import rotor_vel_limits
+
+    n = len(models)
+    template = make_sim(models[0], dynamics, n_worlds, n, freq)
+    one = {m: template if m == models[0] else make_sim(m, dynamics, 1, 1, freq) for m in dict.fromkeys(models)}
+    data = template.data
+    axes = jax.tree_util.tree_map_with_path(_leaf_axis, data)
+    per_model = {m: jax.tree.leaves(s.data) for m, s in one.items()}
+    nominal = np.array([float(np.ravel(one[m].data.params.mass)[0]) for m in models], np.float32)
+
+    def stacked(i, axis, leaf):
+        if axis != 0:
+            return leaf
+        return jnp.stack([jnp.asarray(per_model[m][i]) for m in models])
+
+    leaves = [stacked(i, a, x) for i, (a, x) in enumerate(zip(jax.tree.leaves(axes), jax.tree.leaves(data)))]
+    data = jax.tree.unflatten(jax.tree.structure(data), leaves)
+    data = data.replace(params=data.params.replace(
+        mass=jnp.broadcast_to(jnp.asarray(nominal)[None, :, None], (n_worlds, n, 1))))
+    limits = {m: rotor_vel_limits(one[m].dynamics, one[m].drone) for m in one}
+    return SwarmPhysics(
+        model=MIXED,
+        ctrl_mass=np.array([trimmed_controller_mass(m, dynamics, freq) for m in models], np.float32),
+        nominal_mass=nominal, step_fns=tuple(template.step_pipeline.items()), default=data, axes=axes,
+        rotor_limits=(np.array([limits[m][0] for m in models], np.float32),
+                      np.array([limits[m][1] for m in models], np.float32)))
+
+
+def build_drones(models: list[str], dynamics: str, n_worlds: int, freq: int) -> SwarmPhysics:
+    """The swarm's one pipeline (drone i is `models[i]`): crazyflow's own for one model, vmapped
+    over the drones for several."""
+    if len(set(models)) > 1:
+        return _mixed(models, dynamics, n_worlds, freq)
+    sim = make_sim(models[0], dynamics, n_worlds, len(models), freq)
+    return SwarmPhysics(model=models[0], ctrl_mass=trimmed_controller_mass(models[0], dynamics, freq),
+                        nominal_mass=float(np.ravel(sim.data.params.mass)[0]),
+                        step_fns=tuple(sim.step_pipeline.items()), default=sim.data)
+
+
+def physics_step(group: SwarmPhysics, data, cmd: Array):
+    """One crazyflow physics step of the swarm under the full-state setpoint `cmd`."""
     data = data.replace(controls=data.controls.replace(state=data.controls.state.replace(staged_cmd=cmd)))
-    for fn in group.step_fns:
-        data = fn(data)
-    return data
+    if group.axes is None:
+        for _, fn in group.step_fns:
+            data = fn(data)
+        return data
+    return _mixed_step(group, data)
+
+
+def _mixed_step(group: SwarmPhysics, data):
+    from crazyflow.sim.sim import clip_rotor_vel_cmd
+
+    clip = dict(group.step_fns)["clip_rotor_vel_cmd"]
+    axes = group.axes
+    in_axes = jax.tree.map(lambda a: None if a < 0 else a, axes)
+
+    def one_drone(d, lower, upper):
+        # Each drone as a one-drone crazyflow swarm: world-batched leaves get their drone axis back.
+        d = jax.tree.map(lambda a, x: jnp.expand_dims(x, 1) if a == 1 else x, axes, d)
+        for name, fn in group.step_fns:
+            if name == "clip_rotor_vel_cmd":  # the limits are each drone's model's
+                d = clip_rotor_vel_cmd(d, lower, upper, clip.keywords["dynamics"])
+            else:
+                d = fn(d)
+        return jax.tree.map(lambda a, x: jnp.squeeze(x, 1) if a == 1 else x, axes, d)
+
+    lower, upper = (jnp.asarray(x) for x in group.rotor_limits)
+    return jax.vmap(one_drone, in_axes=(in_axes, 0, 0), out_axes=in_axes)(data, lower, upper)

@@ -1,7 +1,7 @@
 """The batched landing world: B worlds x N drones, pads, obstacles, pedestrians, contacts.
 
 Pure functions over a `WorldState` pytree; `World` only holds what is fixed for a run (the
-scenario, the crazyflow pipelines, the batch size). One `step` is one policy step: the drones'
+scenario, the crazyflow pipeline, the batch size). One `step` is one policy step: the drones'
 physics runs `scenario.substeps` times under the velocity command, then pads and pedestrians
 move and every contact is checked. Contacts are counted by kind and never resolved: a drone that
 touches anything other than its own pad's top, gently, is out of the episode where it stopped
@@ -24,8 +24,8 @@ from safeswarm.world import aero
 from safeswarm.world import geometry as geo
 from safeswarm.world.crowd import Crowd, crowd_step
 from safeswarm.world.drones import (
-    build_groups,
-    group_masses,
+    build_drones,
+    drone_masses,
     physics_step,
     rotor_thrust,
     set_start,
@@ -45,8 +45,8 @@ KINDS = {"drone_drone": DRONE, "drone_obstacle": OBSTACLE, "drone_pedestrian": P
 
 @struct.dataclass
 class WorldState:
-    sims: tuple  # crazyflow SimData, one per model group
-    refs: tuple  # reference position and velocity per group, (B, n_g, 6)
+    sim: object  # crazyflow SimData of every drone, (B, N, ...) in scenario order
+    ref: Array  # (B, N, 6) each drone's reference position and velocity
     step: Array  # (B,) policy steps since reset
     layout: Layout  # (B, ...)
     pad_pos: Array  # (B, N, 3) centre of each pad's top
@@ -103,9 +103,7 @@ class World:
         self.n = scenario.n_drones
         models = [scenario.drones.model_of(i) for i in range(self.n)]
         self.models = models
-        self.groups = build_groups(models, scenario.drones.dynamics, n_worlds, scenario.physics_hz)
-        order = np.concatenate([g.index for g in self.groups])
-        self._gather = np.argsort(order)  # concatenated-group order -> scenario order
+        self.drones = build_drones(models, scenario.drones.dynamics, n_worlds, scenario.physics_hz)
         self.half = np.asarray(scenario.arena.size, np.float32) / 2
         sc = scenario
         self.n_obstacles = sc.obstacles.cylinders + sc.obstacles.boxes + sc.pedestrians.count + self.n
@@ -127,24 +125,18 @@ class World:
         return total // self.n_worlds
 
     # -- drone state in scenario order ------------------------------------------------------
-    def _join(self, parts: list[Array]) -> Array:
-        return jnp.concatenate(parts, axis=1)[:, self._gather]
-
-    def _split(self, x: Array) -> list[Array]:
-        return [x[:, g.index] for g in self.groups]
-
     def drone_pos(self, s: WorldState) -> Array:
-        return self._join([d.states.pos for d in s.sims])
+        return s.sim.states.pos
 
     def drone_vel(self, s: WorldState) -> Array:
-        return self._join([d.states.vel for d in s.sims])
+        return s.sim.states.vel
 
     def ref_vel(self, s: WorldState) -> Array:
         """The velocity each drone's setpoint is slewing toward the last command with."""
-        return self._join([r[..., 3:] for r in s.refs])
+        return s.ref[..., 3:]
 
     def drone_quat(self, s: WorldState) -> Array:
-        return self._join([d.states.quat for d in s.sims])
+        return s.sim.states.quat
 
     # -- reset -------------------------------------------------------------------------------
     @partial(jax.jit, static_argnums=0)
@@ -166,17 +158,16 @@ class World:
 
     def _build(self, layout: Layout, next_layout: Layout, run_keys: Array, tick: Array) -> WorldState:
         sc = self.scenario
-        sims, refs = [], []
-        for g, start, scale in zip(self.groups, self._split(layout.start), self._split(layout.mass_scale[..., None])):
-            sims.append(set_start(g.default, start, scale[..., 0], g.ctrl_mass))
-            refs.append(jnp.concatenate([start, jnp.zeros_like(start)], -1))
+        d = self.drones
+        sim = set_start(d.default, layout.start, layout.mass_scale, d.ctrl_mass, d.nominal_mass)
+        ref = jnp.concatenate([layout.start, jnp.zeros_like(layout.start)], -1)
         t = jnp.zeros((self.n_worlds, 1))
         pad_pos, pad_vel, pad_acc = self._pads(layout, t)
         crowd = Crowd(pos=layout.ped_pos, vel=jnp.zeros_like(layout.ped_pos), goal=layout.ped_goal,
                       speed=layout.ped_speed, timer=jnp.zeros(layout.ped_speed.shape))
         b, n = self.n_worlds, self.n
         state = WorldState(
-            sims=tuple(sims), refs=tuple(refs), step=jnp.zeros(b, jnp.int32), layout=layout,
+            sim=sim, ref=ref, step=jnp.zeros(b, jnp.int32), layout=layout,
             pad_pos=pad_pos, pad_vel=pad_vel, pad_acc=pad_acc, crowd=crowd,
             status=jnp.zeros((b, n), jnp.int32), hold=jnp.zeros((b, n, 3)),
             events=jnp.zeros((b, n), jnp.int32), touchdown_step=jnp.full((b, n), -1, jnp.int32),
@@ -259,60 +250,50 @@ class World:
             drone_valid=jnp.broadcast_to(~np.eye(self.n, dtype=bool), (self.n_worlds, self.n, self.n)),
         )
 
-    def _move_drones(self, s: WorldState, cmd: Array) -> tuple[tuple, tuple]:
+    def _move_drones(self, s: WorldState, cmd: Array) -> tuple[object, Array]:
         dt = 1.0 / self.scenario.physics_hz
-        cmds = self._split(cmd)
 
         def substep(carry, _):
-            sims, refs = carry
-            sims = self._aerodynamics(s, sims)
-            new_sims, new_refs = [], []
-            for g, data, ref, v in zip(self.groups, sims, refs, cmds):
-                ref, setpoint = velocity_setpoint(data.states.pos, ref, v, dt)
-                new_sims.append(physics_step(g, data, setpoint))
-                new_refs.append(ref)
-            return (tuple(new_sims), tuple(new_refs)), None
+            sim, ref = carry
+            sim = self._aerodynamics(s, sim)
+            ref, setpoint = velocity_setpoint(sim.states.pos, ref, cmd, dt)
+            return (physics_step(self.drones, sim, setpoint), ref), None
 
-        (sims, refs), _ = jax.lax.scan(substep, (s.sims, s.refs), length=self.scenario.substeps)
-        return sims, refs
+        (sim, ref), _ = jax.lax.scan(substep, (s.sim, s.ref), length=self.scenario.substeps)
+        return sim, ref
 
-    def _aerodynamics(self, s: WorldState, sims: tuple) -> tuple:
-        """The groups' states with this physics step's ground effect and downwash as their
+    def _aerodynamics(self, s: WorldState, sim):
+        """The drones' states with this physics step's ground effect and downwash as their
         disturbance force (`world.aero`); unchanged where the scenario has neither."""
         on = self.scenario.aerodynamics
         if not (on.ground_effect or on.downwash):
-            return sims
-        pos = self._join([d.states.pos for d in sims])
-        thrust = self._join([rotor_thrust(d) for d in sims])
+            return sim
+        pos, thrust = sim.states.pos, rotor_thrust(sim)
         force = jnp.zeros_like(pos)
         if on.ground_effect:
             height = aero.surface_below(jnp, pos, s.pad_pos, self.scenario.pads.radius)
-            force = force + aero.ground_effect_force(jnp, thrust, self._join([d.states.quat for d in sims]), height)
+            force = force + aero.ground_effect_force(jnp, thrust, sim.states.quat, height)
         if on.downwash:
             force = force + aero.downwash_force(jnp, pos, thrust, s.status == FLYING)
-        return tuple(d.replace(states=d.states.replace(force=f)) for d, f in zip(sims, self._split(force)))
+        return sim.replace(states=sim.states.replace(force=force))
 
-    def _pin(self, sims: tuple, refs: tuple, frozen: Array, pos: Array, vel: Array) -> tuple[tuple, tuple]:
+    def _pin(self, sim, ref: Array, frozen: Array, pos: Array, vel: Array) -> tuple[object, Array]:
         """Overwrite the physics state of landed and crashed drones (they no longer fly)."""
-        out_sims, out_refs = [], []
-        for data, ref, f, p, v in zip(sims, refs, self._split(frozen), self._split(pos), self._split(vel)):
-            st = data.states
-            f3 = f[..., None]
-            st = st.replace(
-                pos=jnp.where(f3, p, st.pos), vel=jnp.where(f3, v, st.vel),
-                quat=jnp.where(f[..., None], jnp.array([0.0, 0.0, 0.0, 1.0]), st.quat),
-                ang_vel=jnp.where(f3, 0.0, st.ang_vel),
-            )
-            out_sims.append(data.replace(states=st))
-            out_refs.append(jnp.where(f3, jnp.concatenate([p, v], -1), ref))
-        return tuple(out_sims), tuple(out_refs)
+        st = sim.states
+        f3 = frozen[..., None]
+        st = st.replace(
+            pos=jnp.where(f3, pos, st.pos), vel=jnp.where(f3, vel, st.vel),
+            quat=jnp.where(f3, jnp.array([0.0, 0.0, 0.0, 1.0]), st.quat),
+            ang_vel=jnp.where(f3, 0.0, st.ang_vel),
+        )
+        return sim.replace(states=st), jnp.where(f3, jnp.concatenate([pos, vel], -1), ref)
 
     # -- step --------------------------------------------------------------------------------
     @partial(jax.jit, static_argnums=0)
     def step(self, s: WorldState, action: Array) -> tuple[WorldState, Geometry]:
         cmd, s = self.command(s, action)
-        sims, refs = self._move_drones(s, cmd)
-        return self.settle(s, sims, refs)
+        sim, ref = self._move_drones(s, cmd)
+        return self.settle(s, sim, ref)
 
     def command(self, s: WorldState, action: Array) -> tuple[Array, WorldState]:
         """The velocity command (B, N, 3) the drones fly this step: clipped to the speed limit,
@@ -332,39 +313,34 @@ class World:
         return jnp.where((s.status == FLYING)[..., None], cmd, 0.0), s
 
     def with_drones(self, s: WorldState, pos: Array, vel: Array, quat: Array, ang_vel: Array,
-                    ref: Array) -> tuple[tuple, tuple]:
+                    ref: Array) -> tuple[object, Array]:
         """The crazyflow states and references of `s` overwritten with drone states (B, N, ...)
         flown by another engine, in scenario order: what `settle` reads after that engine's step."""
-        sims = []
-        for data, p, v, q, w in zip(s.sims, self._split(pos), self._split(vel), self._split(quat),
-                                    self._split(ang_vel)):
-            sims.append(data.replace(states=data.states.replace(pos=p, vel=v, quat=q, ang_vel=w)))
-        return tuple(sims), tuple(self._split(ref))
+        return s.sim.replace(states=s.sim.states.replace(pos=pos, vel=vel, quat=quat, ang_vel=ang_vel)), ref
 
     def refs(self, s: WorldState) -> Array:
         """The drones' reference positions and velocities (B, N, 6), in scenario order."""
-        return self._join(list(s.refs))
+        return s.ref
 
     def masses(self, s: WorldState) -> Array:
         """Each drone's mass this episode (B, N) in kg."""
-        return self._join([group_masses(d) for d in s.sims])
+        return drone_masses(s.sim)
 
-    def settle(self, s: WorldState, sims: tuple, refs: tuple, contacts: "Contacts | None" = None
+    def settle(self, s: WorldState, sim, ref: Array, contacts: "Contacts | None" = None
                ) -> tuple[WorldState, Geometry]:
         """Everything of a step after the drones flew it, as named stages: the scene moves (pads,
         pedestrians), contacts are found (from our analytic shapes, or as another physics engine
         reports them), each drone's outcome is judged (landed, crashed, flying on), landed and
         crashed drones are pinned, and the closest approach is kept."""
-        pos = self._join([d.states.pos for d in sims])
-        vel = self._join([d.states.vel for d in sims])
+        pos, vel = sim.states.pos, sim.states.vel
         flew = s.status == FLYING
         sep = self._separation(pos)
         pad_pos, pad_vel, pad_acc, crowd, key = self._move_scene(s)
         found = self._contacts(s.layout, crowd, pad_pos, pad_vel, pos, sep) if contacts is None else contacts
         s = self._judge(s, pos, vel, pad_pos, pad_vel, found).replace(pad_pos=pad_pos, pad_vel=pad_vel,
                                                                       pad_acc=pad_acc, crowd=crowd, key=key)
-        sims, refs = self._pin_settled(s, sims, refs)
-        s = s.replace(sims=sims, refs=refs)
+        sim, ref = self._pin_settled(s, sim, ref)
+        s = s.replace(sim=sim, ref=ref)
         g = self.geometry(s)
         return self._closest_approach(s, flew, sep, g), g
 
@@ -428,12 +404,12 @@ class World:
                          touchdown_step=jnp.where(lands, step[:, None], s.touchdown_step),
                          touchdown_error=jnp.where(lands, down.error, s.touchdown_error))
 
-    def _pin_settled(self, s: WorldState, sims: tuple, refs: tuple) -> tuple[tuple, tuple]:
+    def _pin_settled(self, s: WorldState, sim, ref: Array) -> tuple[object, Array]:
         """Landed drones sit on their pad's top and ride along; crashed ones stay where they stopped."""
         hd = self.scenario.drones.height / 2
         on_pad = s.pad_pos + s.hold * jnp.array([1.0, 1.0, 0.0]) + jnp.array([0.0, 0.0, hd])
         landed = (s.status == LANDED)[..., None]
-        return self._pin(sims, refs, s.status != FLYING, jnp.where(landed, on_pad, s.hold), jnp.where(landed, s.pad_vel, 0.0))
+        return self._pin(sim, ref, s.status != FLYING, jnp.where(landed, on_pad, s.hold), jnp.where(landed, s.pad_vel, 0.0))
 
     def _closest_approach(self, s: WorldState, flew: Array, sep: Array, g: Geometry) -> WorldState:
         """The smallest gap each drone has kept to any solid or drone while it flew (`flew`: the
