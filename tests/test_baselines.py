@@ -131,9 +131,9 @@ def test_a_baseline_run_resumes_where_it_stopped_and_its_policy_flies(tmp_path):
 
     sc = load("obstacles")
     cfg = TrainConfig(algo="ppo", worlds=8, rollout=8, minibatches=2, epochs=1, updates=2, checkpoint_every=1).validate()
-    first = train_single_agent(sc, cfg, SafetyConfig(), tmp_path, progress=False, stop_after=1)
+    first = train_single_agent(sc, cfg, None, tmp_path, progress=False, stop_after=1)
     assert [h["update"] for h in first] == [1] and (tmp_path / "checkpoint.json").is_file()
-    both = train_single_agent(sc, cfg, SafetyConfig(), tmp_path, progress=False)  # resumes at update 2
+    both = train_single_agent(sc, cfg, None, tmp_path, progress=False)  # resumes at update 2
     assert [h["update"] for h in both] == [1, 2] and json.dumps(both[0]) == json.dumps(first[0])  # NaN: no landing
     assert 0.0 <= both[1]["success_rate"] <= 1.0 and both[1]["agent_steps"] == 2 * 8 * 8
     from safeswarm.env.landing_env import LandingEnv
@@ -164,16 +164,16 @@ def test_a_baseline_run_keeps_its_best_evaluated_policy_across_a_resume(tmp_path
     sc = load("obstacles")
     cfg = TrainConfig(algo="ppo", worlds=4, rollout=8, minibatches=2, epochs=1, updates=4, checkpoint_every=1,
                       curriculum=False, gate_window=1, patience=0).validate()
-    baselines.train_single_agent(sc, cfg, SafetyConfig(), tmp_path, progress=False, stop_after=2)
+    baselines.train_single_agent(sc, cfg, None, tmp_path, progress=False, stop_after=2)
     kept = checkpoint.read_meta(tmp_path, "policy")
     assert kept["update"] == 2 and kept["score"][0] == 0.75
     arrays = (tmp_path / kept["arrays"]).read_bytes()
 
-    baselines.train_single_agent(sc, cfg, SafetyConfig(), tmp_path, progress=False, stop_after=1)  # update 3: worse
+    baselines.train_single_agent(sc, cfg, None, tmp_path, progress=False, stop_after=1)  # update 3: worse
     assert checkpoint.read_meta(tmp_path, "checkpoint")["update"] == 3
     assert checkpoint.read_meta(tmp_path, "policy") == kept and (tmp_path / kept["arrays"]).read_bytes() == arrays
 
-    baselines.train_single_agent(sc, cfg, SafetyConfig(), tmp_path, progress=False)  # update 4: better
+    baselines.train_single_agent(sc, cfg, None, tmp_path, progress=False)  # update 4: better
     assert checkpoint.read_meta(tmp_path, "policy")["update"] == 4
 
 
@@ -192,15 +192,15 @@ def test_a_baseline_goes_through_the_curriculum_drops_its_rate_ends_and_resumes_
     sc = load("obstacles")
     cfg = TrainConfig(algo=kind, worlds=4, rollout=8, minibatches=2, epochs=1, updates=12, checkpoint_every=1,
                       patience=1, lr_drops=1).validate()
-    straight = baselines.train_single_agent(sc, cfg, SafetyConfig(), tmp_path / "a", progress=False)
+    straight = baselines.train_single_agent(sc, cfg, None, tmp_path / "a", progress=False)
     names = [m["stage_name"] for m in straight]
     assert names[0] == "solo" and set(names[1:]) == {"obstacles"}
     assert sorted({round(m["lr_scale"], 6) for m in straight}) == [round(1 / 3, 6), 1.0] and len(straight) < 12
     meta = json.loads((tmp_path / "a" / "checkpoint.json").read_text())
     assert meta["finished"] == "plateau" and meta["stage_name"] == "obstacles"
     assert json.loads((tmp_path / "a" / "policy.json").read_text())["scenario"] == "obstacles"
-    baselines.train_single_agent(sc, cfg, SafetyConfig(), tmp_path / "b", progress=False, stop_after=3)
-    resumed = baselines.train_single_agent(sc, cfg, SafetyConfig(), tmp_path / "b", progress=False)
+    baselines.train_single_agent(sc, cfg, None, tmp_path / "b", progress=False, stop_after=3)
+    resumed = baselines.train_single_agent(sc, cfg, None, tmp_path / "b", progress=False)
     strip = lambda h: json.dumps([{k: v for k, v in m.items() if k != "wall_s"} for m in h])  # NaN == NaN
     assert strip(resumed) == strip(straight)
 

@@ -158,11 +158,12 @@ def test_resume_continues_exactly_as_the_uninterrupted_run(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("critic", ["agent", "world"])
-def test_mappo_learns_to_land_one_drone_within_minutes(tmp_path, critic):
+def test_mappo_learns_to_land_one_drone_within_minutes(tmp_path):
     """From a fresh actor to landing: success of the deterministic policy on held-out
     evaluation episodes, before training and after 160 updates (about 1.5 minutes here), with
-    either critic."""
+    the world critic (the agent critic, the default, learns from nothing in
+    tests/test_curriculum.py)."""
+    critic = "world"
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.evaluation.runner import run_episodes
     from safeswarm.policies import resolve

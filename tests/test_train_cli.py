@@ -44,15 +44,22 @@ def kill_after_checkpoint(proc, folder, update: int):
     return proc
 
 
-@pytest.mark.slow
-def test_kill_9_then_the_same_command_resumes(tmp_path):
-    a, b = tmp_path / "a", tmp_path / "b"
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """The metrics of ARGS run without interruption: what every interrupted run must resume to."""
+    a = tmp_path_factory.mktemp("uninterrupted")
     assert _cli(*ARGS, "--out", str(a)).wait(timeout=600) == 0
+    return _metrics(a)
+
+
+@pytest.mark.slow
+def test_kill_9_then_the_same_command_resumes(tmp_path, uninterrupted):
+    b = tmp_path / "b"
     victim = kill_after_checkpoint(_cli(*ARGS, "--out", str(b)), b, 2)
     assert victim.returncode == -signal.SIGKILL
     assert json.loads((b / "checkpoint.json").read_text())["update"] < 8, "killed too late to test a resume"
     assert _cli(*ARGS, "--out", str(b)).wait(timeout=600) == 0
-    assert _metrics(a) == _metrics(b)
+    assert _metrics(b) == uninterrupted
     assert not list(b.glob("*.tmp*"))
 
 
@@ -120,7 +127,7 @@ def test_bench_train_times_each_critic_and_the_rollout_and_learner_alone(tmp_pat
         assert 0 < r["rollout_s"] and 0 < r["learn_s"] and 0 < r["update_s"]
     printed = stdout.decode()
     assert "actor from pretrained:single" in printed
-    assert "agent critic, 1 device(s), 2 epochs" in printed and "world critic, 1 device(s), 2 epochs" in printed
+    assert "agent critic, mlp actor, 1 device(s), 2 epochs" in printed and "world critic, mlp actor, 1 device(s), 2 epochs" in printed
     assert printed.count("rollout alone") == 2 and printed.count("learner alone") == 2
 
 
@@ -168,9 +175,8 @@ sys.exit(main(sys.argv[2:]))
 
 
 @pytest.mark.slow
-def test_killed_in_the_middle_of_writing_a_checkpoint_the_same_command_resumes_exactly(tmp_path):
-    a, b = tmp_path / "a", tmp_path / "b"
-    assert _cli(*ARGS, "--out", str(a)).wait(timeout=600) == 0
+def test_killed_in_the_middle_of_writing_a_checkpoint_the_same_command_resumes_exactly(tmp_path, uninterrupted):
+    b = tmp_path / "b"
     # Each checkpoint writes its arrays, then its JSON (`policies.checkpoint.save`): die between
     # the two halves of a later checkpoint — the new arrays on disk, the JSON still the old one.
     for nth in (7, 5):  # the second in the resumed run, which writes fewer
@@ -178,7 +184,7 @@ def test_killed_in_the_middle_of_writing_a_checkpoint_the_same_command_resumes_e
                                 capture_output=True, timeout=600)
         assert victim.returncode == -signal.SIGKILL, victim.stderr.decode()[-500:]
     assert _cli(*ARGS, "--out", str(b)).wait(timeout=600) == 0
-    assert _metrics(a) == _metrics(b)
+    assert _metrics(b) == uninterrupted
 
 
 def test_ctrl_c_stops_a_command_within_seconds_with_130_and_no_output(tmp_path):
