@@ -178,6 +178,7 @@ def test_a_baseline_run_keeps_its_best_evaluated_policy_across_a_resume(tmp_path
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_a_baseline_goes_through_the_curriculum_drops_its_rate_ends_and_resumes_exactly(tmp_path, monkeypatch):
     """rejax's learners take MAPPO's path: the same stages (a stand-in gate, met at once), the
     learning-rate drop and the end on a plateau, shown in metrics.jsonl and the checkpoint; a run

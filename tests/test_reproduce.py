@@ -195,6 +195,7 @@ def test_train_step_runs_as_a_training_run_whose_policy_flies(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_the_suite_spread_over_worker_processes_gives_one_processs_results(tmp_path):
     # `reproduce --jobs 2`: rows, PyBullet runs and recordings go to two spawned processes, each
     # with its own JAX; every episode depends on its key only, so the report's numbers must be

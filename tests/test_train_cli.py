@@ -108,6 +108,7 @@ def test_marlander_trains_without_the_safety_layer_at_its_own_speed(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_bench_train_times_each_critic_and_the_rollout_and_learner_alone(tmp_path):
     out = tmp_path / "bench.json"
     p = _cli("bench", "train", "--scenario", "single", "--worlds", "16", "--seconds", "0.5", "--devices", "1",
@@ -132,6 +133,7 @@ def test_bench_train_times_each_critic_and_the_rollout_and_learner_alone(tmp_pat
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_bench_learn_reports_each_scenario_and_seed_and_refuses_bad_input(tmp_path):
     out = tmp_path / "learn.json"
     p = _cli("bench", "learn", "--scenario", "single", "--seeds", "0", "1", "--max-updates", "2", "--target", "0.99",
@@ -175,6 +177,7 @@ sys.exit(main(sys.argv[2:]))
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_killed_in_the_middle_of_writing_a_checkpoint_the_same_command_resumes_exactly(tmp_path, uninterrupted):
     b = tmp_path / "b"
     # Each checkpoint writes its arrays, then its JSON (`policies.checkpoint.save`): die between
