@@ -77,6 +77,11 @@ def rotor_speed_for(rpm2thrust, thrust, xp=jnp):
     return (-k1 + xp.sqrt(k1 ** 2 - 4 * k2 * (k0 - thrust))) / (2 * k2)
 
 
+def model_mass(sim) -> float:
+    """The nominal mass (kg) of a crazyflow `Sim`'s drone model."""
+    return float(np.ravel(sim.data.params.mass)[0])
+
+
 def hover_rotor_speed(params, mass: Array) -> Array | None:
     """Rotor speed (RPM) at which four rotors carry `mass`; None for models without rotors."""
     if not hasattr(params, "rpm2thrust"):
@@ -183,7 +188,7 @@ def trimmed_controller_mass(model: str, dynamics: str, freq: int) -> float:
             return float(json.load(f)["ctrl_mass"])
     n = 64
     sim = make_sim(model, dynamics, n, 1, freq)
-    nominal = float(np.ravel(sim.data.params.mass)[0])
+    nominal = model_mass(sim)
     candidates = nominal * np.linspace(0.6, 1.6, n)
     pos = jnp.zeros((n, 1, 3)).at[..., 2].set(1.0)
     data = set_start(sim.data, pos, jnp.ones((n, 1)), 0.0, nominal)
@@ -205,7 +210,7 @@ def trimmed_controller_mass(model: str, dynamics: str, freq: int) -> float:
 
 
 def _leaf_axis(path, _leaf) -> int:
-    """How a mixed group's SimData leaf is vmapped over the drones: 1, world-batched (B, n, ...),
+    """How a mixed swarm's SimData leaf is vmapped over the drones: 1, world-batched (B, n, ...),
     as states and controller memories are; 0, a model parameter stacked per drone (n, ...); -1,
     shared by every drone (the step counters, the core)."""
     keys = [getattr(k, "name", getattr(k, "key", None)) for k in path]
@@ -225,7 +230,7 @@ def _mixed(models: list[str], dynamics: str, n_worlds: int, freq: int) -> SwarmP
     data = template.data
     axes = jax.tree_util.tree_map_with_path(_leaf_axis, data)
     per_model = {m: jax.tree.leaves(s.data) for m, s in one.items()}
-    nominal = np.array([float(np.ravel(one[m].data.params.mass)[0]) for m in models], np.float32)
+    nominal = np.array([model_mass(one[m]) for m in models], np.float32)
 
     def stacked(i, axis, leaf):
         if axis != 0:
@@ -252,36 +257,36 @@ def build_drones(models: list[str], dynamics: str, n_worlds: int, freq: int) -> 
         return _mixed(models, dynamics, n_worlds, freq)
     sim = make_sim(models[0], dynamics, n_worlds, len(models), freq)
     return SwarmPhysics(model=models[0], ctrl_mass=trimmed_controller_mass(models[0], dynamics, freq),
-                        nominal_mass=float(np.ravel(sim.data.params.mass)[0]),
+                        nominal_mass=model_mass(sim),
                         step_fns=tuple(sim.step_pipeline.items()), default=sim.data)
 
 
-def physics_step(group: SwarmPhysics, data, cmd: Array):
+def physics_step(physics: SwarmPhysics, data, cmd: Array):
     """One crazyflow physics step of the swarm under the full-state setpoint `cmd`."""
     data = data.replace(controls=data.controls.replace(state=data.controls.state.replace(staged_cmd=cmd)))
-    if group.axes is None:
-        for _, fn in group.step_fns:
+    if physics.axes is None:
+        for _, fn in physics.step_fns:
             data = fn(data)
         return data
-    return _mixed_step(group, data)
+    return _mixed_step(physics, data)
 
 
-def _mixed_step(group: SwarmPhysics, data):
+def _mixed_step(physics: SwarmPhysics, data):
     from crazyflow.sim.sim import clip_rotor_vel_cmd
 
-    clip = dict(group.step_fns)["clip_rotor_vel_cmd"]
-    axes = group.axes
+    clip = dict(physics.step_fns)["clip_rotor_vel_cmd"]
+    axes = physics.axes
     in_axes = jax.tree.map(lambda a: None if a < 0 else a, axes)
 
     def one_drone(d, lower, upper):
         # Each drone as a one-drone crazyflow swarm: world-batched leaves get their drone axis back.
         d = jax.tree.map(lambda a, x: jnp.expand_dims(x, 1) if a == 1 else x, axes, d)
-        for name, fn in group.step_fns:
+        for name, fn in physics.step_fns:
             if name == "clip_rotor_vel_cmd":  # the limits are each drone's model's
                 d = clip_rotor_vel_cmd(d, lower, upper, clip.keywords["dynamics"])
             else:
                 d = fn(d)
         return jax.tree.map(lambda a, x: jnp.squeeze(x, 1) if a == 1 else x, axes, d)
 
-    lower, upper = (jnp.asarray(x) for x in group.rotor_limits)
+    lower, upper = (jnp.asarray(x) for x in physics.rotor_limits)
     return jax.vmap(one_drone, in_axes=(in_axes, 0, 0), out_axes=in_axes)(data, lower, upper)
