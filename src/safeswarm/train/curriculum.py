@@ -5,6 +5,9 @@ The stages are derived from the scenario by one rule, whatever the scenario is:
   solo     one drone, its start near its pad (at most SOLO_START m away, SOLO_HEIGHT m up), nothing
            else in the arena, the pad still — where the paper's dense terms pull toward the pad
            and a landing is found by exploring;
+  scatter  only for a learner flying without a safety layer, and only if the scenario puts its
+           obstacles in the way: every drone, the obstacles placed anywhere in the arena — seen and
+           met now and then, before they stand across every path;
   swarm    every drone, every obstacle, the scenario's own starts; pads still, no pedestrians;
   pads     the scenario's pad motion too (only if its pads move and it has pedestrians to add after);
   NAME     the scenario itself — always the last stage, never exceeded.
@@ -14,7 +17,10 @@ whose layout cannot be placed. The run moves on when the training success rate, 
 `window` updates of the current stage, has reached `gate` and the stage has stopped improving
 (`Plateau`: success, touchdown error and landing time), or `STAGE_SETTLE` updates after the gate
 was first met: an actor moved on as soon as it first lands is still slow and wobbly, and in the
-harder stage it slid back into hovering. The actor and its observation normaliser
+harder stage it slid back into hovering. A stage whose success stalls below the gate — no new
+best for `STAGE_SETTLE` updates — moves on too, if it has reached `STALL_FLOOR` of the gate: what
+it teaches is learnt as far as this learner takes it (without a safety layer `scatter` tops out
+below the gate), and waiting longer only lets the action spread shrink. The actor and its observation normaliser
 carry over from stage to stage; the critic and the optimiser start afresh (the global state, and
 with it the critic's input, changes size with the drone count).
 """
@@ -35,6 +41,8 @@ STAGE_PATIENCE = 20
 """Updates without improvement after which a stage past its gate is done."""
 STAGE_SETTLE = 100
 """Updates after a stage first meets its gate at which it is done, improving or not."""
+STALL_FLOOR = 0.5
+"""Share of the gate an earlier stage must reach to move on once its success has stalled."""
 
 
 @dataclass(frozen=True)
@@ -65,9 +73,20 @@ def solo(sc: Scenario) -> Scenario:
     return _no_people(_still(replace(sc, drones=drones, pads=pads, obstacles=obstacles)))
 
 
-def stages(sc: Scenario, feasible=None) -> list[Stage]:
-    """The stages toward `sc`, easiest first; the last is `sc` itself. `feasible(scenario)` says
-    whether an easy stage's layouts can be placed (default: `world.layout.check_feasible`)."""
+def _in_the_way(o) -> bool:
+    """Some obstacles are placed across the start-to-pad lines (fixed ones are where they are)."""
+    return o.placement == "between" and bool((o.cylinders and not o.fixed_cylinders) or (o.boxes and not o.fixed_boxes))
+
+
+def _scattered(sc: Scenario) -> Scenario:
+    return replace(sc, obstacles=replace(sc.obstacles, placement="uniform"))
+
+
+def stages(sc: Scenario, unfiltered: bool = False, feasible=None) -> list[Stage]:
+    """The stages toward `sc`, easiest first; the last is `sc` itself. `unfiltered`: the learner
+    flies without a safety layer, so it must learn to avoid the obstacles itself (`scatter`).
+    `feasible(scenario)` says whether an easy stage's layouts can be placed (default:
+    `world.layout.check_feasible`)."""
     if feasible is None:
         from safeswarm.world.layout import check_feasible
 
@@ -78,7 +97,10 @@ def stages(sc: Scenario, feasible=None) -> list[Stage]:
                 return False
             return True
 
-    candidates = [("solo", solo(sc)), ("swarm", _no_people(_still(sc))), ("pads", _no_people(sc))]
+    candidates = [("solo", solo(sc))]
+    if unfiltered and _in_the_way(sc.obstacles):
+        candidates.append(("scatter", _scattered(_no_people(_still(sc)))))
+    candidates += [("swarm", _no_people(_still(sc))), ("pads", _no_people(sc))]
     out: list[Stage] = []
     for name, s in candidates:
         s = replace(s, name=f"{sc.name}/{name}").validate()
@@ -101,6 +123,16 @@ def smoothed(values: list[float], window: int) -> float:
 def gate_met(stage_success: list[float], gate: float, window: int) -> bool:
     """The stage's training success, over its last `window` updates, has reached `gate`."""
     return len(stage_success) >= window and smoothed(stage_success, window) >= gate
+
+
+def stalled(stage_success: list[float], window: int, patience: int, min_gain: float = 0.01) -> bool:
+    """No new best smoothed success (by `min_gain`) in the last `patience` updates of the stage."""
+    best, best_at = -1.0, 0
+    for i in range(1, len(stage_success) + 1):
+        s = smoothed(stage_success[:i], window)
+        if s >= best + min_gain:
+            best, best_at = s, i
+    return len(stage_success) - best_at >= patience
 
 
 def landed_mean(values: list[float], window: int) -> float:
@@ -224,7 +256,10 @@ class Course:
         met = gate_met(success, self.gate, self._window)
         self.gate_at = self.gate_at or (len(success) if met else None)
         if not self.last:
-            if met and (flat or len(success) - self.gate_at >= self._n(STAGE_SETTLE)):
+            settled = met and (flat or len(success) - self.gate_at >= self._n(STAGE_SETTLE))
+            stuck = (not met and smoothed(success, self._window) >= STALL_FLOOR * self.gate
+                     and stalled(success, self._window, self._n(STAGE_SETTLE)))
+            if settled or stuck:
                 self.index += 1
                 self._restart()
                 return keep, "advance"

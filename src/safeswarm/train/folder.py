@@ -140,7 +140,9 @@ def describe_plan(plan: list[curriculum.Stage], cfg: TrainConfig, every: int = 1
         names += f" (judged on an evaluation every {every} updates)"
     gate = (f"; a stage is done at {cfg.gate:.0%} training success over {cfg.gate_window} updates once it "
             f"stops improving for {curriculum.STAGE_PATIENCE} updates (at most {curriculum.STAGE_SETTLE} past "
-            "the gate)" if len(plan) > 1 else "")
+            "the gate), or once it stalls below the gate for "
+            f"{curriculum.STAGE_SETTLE} updates having reached {curriculum.STALL_FLOOR * cfg.gate:.0%}"
+            if len(plan) > 1 else "")
     end = (f"; ends earlier once {plan[-1].name} has met the gate and its success, precision and landing time "
            f"stop improving for "
            f"{cfg.patience} updates after {cfg.lr_drops} learning-rate drop(s) (x1/3 each)" if cfg.patience else "")
