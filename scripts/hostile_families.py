@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -49,11 +50,8 @@ def _policy(tmp: Path, change_meta=None, nan=False) -> str:
 
     from safeswarm.policies.pretrained import policy_folder
 
-    src = policy_folder("single")
     dst = tmp / "pol"
-    dst.mkdir()
-    for f in src.iterdir():
-        (dst / f.name).write_bytes(f.read_bytes())
+    shutil.copytree(policy_folder("pretrained:single"), dst)
     if change_meta is not None:
         meta = json.loads((dst / "policy.json").read_text())
         (dst / "policy.json").write_text(json.dumps(change_meta(meta)))
@@ -234,9 +232,12 @@ def main() -> int:
     ap.add_argument("--json", help="also write the rows to this file")
     args = ap.parse_args()
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    rows = [refused(n, m) for n, _, m in CASES if args.only in n]
-    rows += [interrupted(n, a) for n, a in INTERRUPTS if args.only in n]
-    for r in rows:
+    rows = []
+    jobs = [(refused, n, m) for n, _, m in CASES] + [(interrupted, n, a) for n, a in INTERRUPTS]
+    jobs = [(fn, n, x) for fn, n, x in jobs if args.only in n]
+    for fn, n, x in jobs:
+        r = fn(n, x)
+        rows.append(r)
         print(f"{'ok  ' if r['ok'] else 'FAIL'} {r['family']:<45} exit {r['code']} ({r['seconds']} s): {r['message'][:110]}"
               + (f"  left: {r['left']}" if r["left"] else ""), flush=True)
     bad = [r for r in rows if not r["ok"]]

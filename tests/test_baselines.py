@@ -195,8 +195,7 @@ def test_a_baseline_goes_through_the_curriculum_drops_its_rate_ends_and_resumes_
                       patience=1, lr_drops=1).validate()
     straight = baselines.train_single_agent(sc, cfg, None, tmp_path / "a", progress=False)
     names = [m["stage_name"] for m in straight]
-    # Without a safety layer the obstacles come scattered before they stand in the way.
-    assert names[:2] == ["solo", "scatter"] and set(names[2:]) == {"obstacles"}
+    assert names[0] == "solo" and set(names[1:]) == {"obstacles"}
     assert sorted({round(m["lr_scale"], 6) for m in straight}) == [round(1 / 3, 6), 1.0] and len(straight) < 12
     meta = json.loads((tmp_path / "a" / "checkpoint.json").read_text())
     assert meta["finished"] == "plateau" and meta["stage_name"] == "obstacles"

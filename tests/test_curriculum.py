@@ -60,23 +60,6 @@ def test_a_users_file_gets_stages_from_its_own_fields(tmp_path):
     assert [st.name for st in plan] == ["solo", "mine"]
 
 
-@pytest.mark.parametrize("name", ["static", "moving", "obstacles"])
-def test_without_a_safety_layer_obstacles_in_the_way_come_scattered_first(name):
-    sc = load(name)
-    plain = curriculum.stages(sc, feasible=lambda s: True)
-    plan = curriculum.stages(sc, unfiltered=True, feasible=lambda s: True)
-    assert [st.name for st in plan] == [plain[0].name, "scatter"] + [st.name for st in plain[1:]]
-    scatter = plan[1].scenario
-    _never_harder(scatter, sc)
-    assert scatter.obstacles == replace(sc.obstacles, placement="uniform")
-    assert (scatter.n_drones, scatter.pads.moving, scatter.pedestrians.count) == (sc.n_drones, False, 0)
-    # Nothing to scatter: no obstacles, or only fixed ones, or already placed anywhere.
-    for obstacles in (replace(sc.obstacles, cylinders=0, boxes=0), replace(sc.obstacles, placement="uniform"),
-                      replace(sc.obstacles, cylinders=1, boxes=0, fixed_cylinders=((1.0, 1.0, 0.2, 2.0),))):
-        other = replace(sc, obstacles=obstacles)
-        assert "scatter" not in [st.name for st in curriculum.stages(other, unfiltered=True, feasible=lambda s: True)]
-
-
 def test_an_earlier_stage_stalled_below_its_gate_moves_on_above_the_floor():
     settle = curriculum.STAGE_SETTLE
     below = 0.6  # under the gate, over its floor
@@ -127,13 +110,12 @@ def test_the_stage_advances_at_its_gate_shows_everywhere_and_resumes(tmp_path, m
     sc = load("obstacles")
     cfg = replace(TINY, updates=6, checkpoint_every=3, patience=0)
     straight = train(sc, cfg, None, tmp_path / "a", progress=False)
-    # No safety layer: the obstacles come scattered before they stand in the way.
-    assert [m["stage_name"] for m in straight] == ["solo", "solo", "scatter", "scatter", "obstacles", "obstacles"]
-    assert [m["stage"] for m in straight] == [0, 0, 1, 1, 2, 2]
+    assert [m["stage_name"] for m in straight] == ["solo", "solo", "obstacles", "obstacles", "obstacles", "obstacles"]
+    assert [m["stage"] for m in straight] == [0, 0, 1, 1, 1, 1]
     board = _scalars(tmp_path / "a" / "tb", "train/stage")
     assert [board[m["agent_steps"]] for m in straight] == [m["stage"] for m in straight]
     meta = json.loads((tmp_path / "a" / "checkpoint.json").read_text())
-    assert (meta["stage"], meta["stage_name"]) == (2, "obstacles")
+    assert (meta["stage"], meta["stage_name"]) == (1, "obstacles")
     assert json.loads((tmp_path / "a" / "policy.json").read_text())["scenario"] == "obstacles"
     train(sc, cfg, None, tmp_path / "b", progress=False, stop_after=4)
     resumed = train(sc, cfg, None, tmp_path / "b", progress=False)

@@ -210,7 +210,7 @@ def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | No
     import optax
 
     check_init_actor(cfg)
-    plan = curriculum.stages(sc, unfiltered=safety is None) if cfg.curriculum else [curriculum.Stage(sc.name, sc)]
+    plan = curriculum.stages(sc) if cfg.curriculum else [curriculum.Stage(sc.name, sc)]
     meta = checkpoint.read_meta(out, "checkpoint") if (out / "checkpoint.json").exists() else {}
     index = min(int(meta.get("stage", 0)), len(plan) - 1)
     env, algo, ts, evaluate = _stage_learner(plan[index], index, cfg, safety)

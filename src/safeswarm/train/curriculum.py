@@ -5,9 +5,6 @@ The stages are derived from the scenario by one rule, whatever the scenario is:
   solo     one drone, its start near its pad (at most SOLO_START m away, SOLO_HEIGHT m up), nothing
            else in the arena, the pad still — where the paper's dense terms pull toward the pad
            and a landing is found by exploring;
-  scatter  only for a learner flying without a safety layer, and only if the scenario puts its
-           obstacles in the way: every drone, the obstacles placed anywhere in the arena — seen and
-           met now and then, before they stand across every path;
   swarm    every drone, every obstacle, the scenario's own starts; pads still, no pedestrians;
   pads     the scenario's pad motion too (only if its pads move and it has pedestrians to add after);
   NAME     the scenario itself — always the last stage, never exceeded.
@@ -19,8 +16,9 @@ whose layout cannot be placed. The run moves on when the training success rate, 
 was first met: an actor moved on as soon as it first lands is still slow and wobbly, and in the
 harder stage it slid back into hovering. A stage whose success stalls below the gate — no new
 best for `STAGE_SETTLE` updates — moves on too, if it has reached `STALL_FLOOR` of the gate: what
-it teaches is learnt as far as this learner takes it (without a safety layer `scatter` tops out
-below the gate), and waiting longer only lets the action spread shrink. The actor and its observation normaliser
+it teaches is learnt as far as this learner takes it, and a run that never reaches the scenario
+asked for never yields a policy for it (MAPPO at lr 3e-4 without the filter sat on its solo
+stage at 49 % for 720 updates: docs/learning.md). The actor and its observation normaliser
 carry over from stage to stage; the critic and the optimiser start afresh (the global state, and
 with it the critic's input, changes size with the drone count).
 """
@@ -73,20 +71,9 @@ def solo(sc: Scenario) -> Scenario:
     return _no_people(_still(replace(sc, drones=drones, pads=pads, obstacles=obstacles)))
 
 
-def _in_the_way(o) -> bool:
-    """Some obstacles are placed across the start-to-pad lines (fixed ones are where they are)."""
-    return o.placement == "between" and bool((o.cylinders and not o.fixed_cylinders) or (o.boxes and not o.fixed_boxes))
-
-
-def _scattered(sc: Scenario) -> Scenario:
-    return replace(sc, obstacles=replace(sc.obstacles, placement="uniform"))
-
-
-def stages(sc: Scenario, unfiltered: bool = False, feasible=None) -> list[Stage]:
-    """The stages toward `sc`, easiest first; the last is `sc` itself. `unfiltered`: the learner
-    flies without a safety layer, so it must learn to avoid the obstacles itself (`scatter`).
-    `feasible(scenario)` says whether an easy stage's layouts can be placed (default:
-    `world.layout.check_feasible`)."""
+def stages(sc: Scenario, feasible=None) -> list[Stage]:
+    """The stages toward `sc`, easiest first; the last is `sc` itself. `feasible(scenario)` says
+    whether an easy stage's layouts can be placed (default: `world.layout.check_feasible`)."""
     if feasible is None:
         from safeswarm.world.layout import check_feasible
 
@@ -97,10 +84,7 @@ def stages(sc: Scenario, unfiltered: bool = False, feasible=None) -> list[Stage]
                 return False
             return True
 
-    candidates = [("solo", solo(sc))]
-    if unfiltered and _in_the_way(sc.obstacles):
-        candidates.append(("scatter", _scattered(_no_people(_still(sc)))))
-    candidates += [("swarm", _no_people(_still(sc))), ("pads", _no_people(sc))]
+    candidates = [("solo", solo(sc)), ("swarm", _no_people(_still(sc))), ("pads", _no_people(sc))]
     out: list[Stage] = []
     for name, s in candidates:
         s = replace(s, name=f"{sc.name}/{name}").validate()

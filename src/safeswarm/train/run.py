@@ -81,7 +81,7 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
     if cfg.devices > len(jax.devices()):
         raise SafeSwarmError(f"devices: {cfg.devices} asked, JAX has {len(jax.devices())} "
                              "(the CLI's --devices sets them up before JAX starts)")
-    plan = curriculum.stages(sc, unfiltered=safety is None) if cfg.curriculum else [curriculum.Stage(sc.name, sc)]
+    plan = curriculum.stages(sc) if cfg.curriculum else [curriculum.Stage(sc.name, sc)]
     meta: dict = {}
     if (out / "checkpoint.json").exists():
         meta = checkpoint.read_meta(out, "checkpoint")
