@@ -209,10 +209,11 @@ def refused(name: str, make) -> dict:
 def interrupted(name: str, argv: list[str], after_s: float = 25.0) -> dict:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        p = subprocess.Popen([EXE, *argv], cwd=tmp, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        p = subprocess.Popen([EXE, *argv], cwd=tmp, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             start_new_session=True)
         time.sleep(after_s)
         t0 = time.monotonic()
-        p.send_signal(signal.SIGINT)
+        os.killpg(p.pid, signal.SIGINT)  # as a terminal's Ctrl-C: to the whole process group
         try:
             _, err = p.communicate(timeout=30)
         except subprocess.TimeoutExpired:

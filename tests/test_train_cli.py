@@ -211,6 +211,20 @@ def test_ctrl_c_stops_a_command_within_seconds_with_130_and_no_output(tmp_path):
     assert list(tmp_path.iterdir()) == []  # no result, no temporary
 
 
+def test_an_interrupted_command_ends_its_worker_processes_too():
+    """`reproduce --jobs` computes in a process pool; a SIGINT sent to the command alone (not a
+    terminal's to the whole group) must not leave its workers running, orphaned."""
+    import multiprocessing
+
+    from safeswarm.cli.app import _end_children
+
+    worker = multiprocessing.get_context("spawn").Process(target=time.sleep, args=(120,))
+    worker.start()
+    _end_children()
+    worker.join(timeout=10)
+    assert not worker.is_alive() and worker.exitcode == -signal.SIGTERM
+
+
 def test_td3_has_its_own_defaults_and_flags_still_win():
     """TD3 at one gradient step per transition unless told otherwise; other learners unchanged."""
     from safeswarm.cli.app import build_parser

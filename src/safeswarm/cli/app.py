@@ -61,6 +61,16 @@ INTERRUPT_GRACE_S = 1.5
 """Seconds Ctrl-C waits for the command to stop by itself before the process ends anyway."""
 
 
+def _end_children() -> None:
+    """Stop this process's worker processes (`reproduce --jobs`' pool) before it ends with 130:
+    a signal sent to this process alone (`kill -INT`, not a terminal's Ctrl-C, which reaches
+    the whole group) would otherwise leave them computing, orphaned."""
+    import multiprocessing
+
+    for child in multiprocessing.active_children():
+        child.terminate()
+
+
 def _interrupts_act_promptly() -> None:
     """Ctrl-C stops the command within INTERRUPT_GRACE_S even while the main thread waits inside
     a long XLA computation, where Python's own handler cannot run until it returns (an
@@ -82,6 +92,7 @@ def _interrupts_act_promptly() -> None:
             if signal.SIGINT in os.read(read, 64):
                 time.sleep(INTERRUPT_GRACE_S)
                 os.write(2, b"safeswarm: interrupted\n")
+                _end_children()
                 os._exit(130)
 
     threading.Thread(target=watch, name="interrupt-watch", daemon=True).start()
@@ -95,6 +106,7 @@ def entry() -> None:
     _interrupts_act_promptly()
     code = main()
     if code == 130:  # interrupted: skip the interpreter's teardown, where JAX's threads could crash it
+        _end_children()
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(130)

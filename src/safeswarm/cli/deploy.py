@@ -38,7 +38,10 @@ def cmd_deploy(args: argparse.Namespace) -> int:
         raise SafeSwarmError(f"--sim-link {args.sim_link}: only for a rehearsal (--sim); real drones are "
                              "always reached through cflib")
     from safeswarm.deploy.faults import check_faults, parse_fault
+    from safeswarm.deploy.run import check_station_policy
     from safeswarm.deploy.swarm import load_swarm
+
+    check_station_policy(args.policy)  # before the simulator is built: seconds, not a compile
 
     faults = [parse_fault(text) for text in args.fault]
     if args.campaign and not (args.sim and args.sim_link == "direct"):

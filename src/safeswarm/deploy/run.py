@@ -19,12 +19,17 @@ from safeswarm.world.world import CRASHED, FLYING, KINDS, LANDED
 STATUS_NAMES = {FLYING: "flying", LANDED: "landed", CRASHED: "crashed"}
 
 
-def _station_policy(name: str, env):
-    from safeswarm.policies import resolve_numpy
-
+def check_station_policy(name: str) -> None:
+    """Refuse a policy the station never flies, before anything is built."""
     if name == "random":
         raise SafeSwarmError("--policy random: not flown by the ground station (uniform random velocities are a "
                              "simulator baseline); use pretrained:NAME, a run folder, apf or hover")
+
+
+def _station_policy(name: str, env):
+    from safeswarm.policies import resolve_numpy
+
+    check_station_policy(name)
     act = resolve_numpy(name, env)
     rng = np.random.default_rng(0)
     return lambda obs: act(rng, obs)
