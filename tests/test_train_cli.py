@@ -177,7 +177,6 @@ sys.exit(main(sys.argv[2:]))
 
 
 @pytest.mark.slow
-@pytest.mark.heavy
 def test_killed_in_the_middle_of_writing_a_checkpoint_the_same_command_resumes_exactly(tmp_path, uninterrupted):
     b = tmp_path / "b"
     # Each checkpoint writes its arrays, then its JSON (`policies.checkpoint.save`): die between
