@@ -210,16 +210,22 @@ def _executor(jobs: int, devices: int):
     from concurrent.futures import ProcessPoolExecutor
 
     # The pool's queues register their semaphores with multiprocessing's resource tracker, a
-    # process started with this environment. Ctrl-C ends this process without releasing them
-    # (`cli.app`: a prompt exit); the tracker then unlinks them itself, and its warning that it
-    # did would follow the command's one line.
-    quiet = "ignore:resource_tracker:UserWarning"
-    if quiet not in os.environ.get("PYTHONWARNINGS", ""):
-        os.environ["PYTHONWARNINGS"] = ",".join(w for w in (os.environ.get("PYTHONWARNINGS"), quiet) if w)
-    # spawn: a fresh interpreter, so each worker's JAX starts with its own device count (a
-    # forked JAX runtime is not safe to use).
-    return ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_start_worker,
-                               initargs=(devices,))
+    # process the pool starts (with this environment) as it makes them. Ctrl-C ends this
+    # process without releasing them (`cli.app`: a prompt exit); the tracker then unlinks them
+    # itself, and its warning that it did would follow the command's one line. The filter is
+    # the tracker's only: the environment is restored once the pool is made.
+    before = os.environ.get("PYTHONWARNINGS")
+    os.environ["PYTHONWARNINGS"] = ",".join(w for w in (before, "ignore:resource_tracker:UserWarning") if w)
+    try:
+        # spawn: a fresh interpreter, so each worker's JAX starts with its own device count (a
+        # forked JAX runtime is not safe to use).
+        return ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_start_worker, initargs=(devices,))
+    finally:
+        if before is None:
+            del os.environ["PYTHONWARNINGS"]
+        else:
+            os.environ["PYTHONWARNINGS"] = before
 
 
 ENGINE_SCENARIOS = ("static", "moving")

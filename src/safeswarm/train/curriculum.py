@@ -113,7 +113,7 @@ def stalled(stage_success: list[float], window: int, patience: int, min_gain: fl
     """No new best smoothed success (by `min_gain`) in the last `patience` updates of the stage."""
     best, best_at = -1.0, 0
     for i in range(1, len(stage_success) + 1):
-        s = smoothed(stage_success[:i], window)
+        s = smoothed(stage_success[max(0, i - window):i], window)  # the prefix's tail, not a copy of it
         if s >= best + min_gain:
             best, best_at = s, i
     return len(stage_success) - best_at >= patience
