@@ -7,6 +7,7 @@ same worlds, same run, windows taken in turns: drone-steps per second of each an
 from __future__ import annotations
 
 import argparse
+import sys
 from dataclasses import replace
 
 from safeswarm.runtime import configure_jax
@@ -30,12 +31,19 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--rounds", type=int, default=2)
     args = ap.parse_args()
+    if args.worlds < 1 or not args.seconds > 0 or args.rounds < 1:
+        ap.error("WORLDS and --rounds must be >= 1 and --seconds > 0")
     configure_jax()
     from safeswarm.bench.timing import in_turns
+    from safeswarm.errors import SafeSwarmError
     from safeswarm.scenario import load
     from safeswarm.world.world import World
 
-    sc = load(args.scenario)
+    try:
+        sc = load(args.scenario)
+    except SafeSwarmError as err:  # one line and status 2, as the CLI answers bad input
+        print(f"mixed_models.py: error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
     one = replace(sc, drones=replace(sc.drones, models=sc.drones.models[:1]))
     flown = {"mixed": sc, "one model": one}
     timers = {label: _timer(World(s, args.worlds), s, args.worlds) for label, s in flown.items()}
