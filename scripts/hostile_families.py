@@ -232,6 +232,15 @@ def main() -> int:
     ap.add_argument("--only", default="", help="run only the families whose name holds this")
     ap.add_argument("--json", help="also write the rows to this file")
     args = ap.parse_args()
+    if args.json:
+        from safeswarm.cli.common import _check_writable
+        from safeswarm.errors import SafeSwarmError
+
+        try:  # refused before the roll-call's minutes, as the commands it calls refuse theirs
+            _check_writable(args.json)
+        except SafeSwarmError as e:
+            print(f"hostile_families: {e}", file=sys.stderr)
+            return 2
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     rows = []
     jobs = [(refused, n, m) for n, _, m in CASES] + [(interrupted, n, a) for n, a in INTERRUPTS]
@@ -244,7 +253,9 @@ def main() -> int:
     bad = [r for r in rows if not r["ok"]]
     print(f"{len(rows) - len(bad)} of {len(rows)} families refused cleanly")
     if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=1))
+        from safeswarm.files import write_text_atomic
+
+        write_text_atomic(Path(args.json), json.dumps(rows, indent=1))
     return 1 if bad else 0
 
 

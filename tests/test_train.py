@@ -379,3 +379,60 @@ def test_a_barriernet_policy_flies_its_own_gains_everywhere(tmp_path, monkeypatc
     monkeypatch.setattr(env, "step_once", spy)
     run_episodes(env, resolve(str(tmp_path / "bn"), env), 4, 0, progress=False)
     assert seen and all(a is not None and a.shape == (4, sc.n_drones, 3) for a in seen)
+
+
+def test_correlated_exploration_noise_is_an_ar1_process_of_unit_variance_fresh_at_each_episode():
+    """With `noise_correlation` rho, each drone's noise follows e' = rho e + sqrt(1 - rho^2) xi:
+    unit variance, lag-one correlation rho, a fresh draw where a world's episode ended; the
+    actions flown are the actor's mean plus its spread times that noise."""
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.train.mappo import MAPPO
+
+    rho = 0.9
+    sc = load("single")
+    cfg = replace(TINY, worlds=256, rollout=64, noise_correlation=rho)
+    algo = MAPPO(LandingEnv(sc, cfg.worlds, None, final_obs=True), cfg)
+    rs = algo.init(jax.random.key(0))
+    (_, _), traj = jax.jit(algo.rollout)(rs.learner, rs.env_state, rs.obs, rs.key, rs.noise)
+    e = np.asarray(traj["noise"])  # (T, B, N, 3): after each step
+    done = np.asarray(traj["done"])
+    assert abs(e.var() - 1) < 0.05
+    carried = ~done[1:]  # worlds whose episode went on from step t to t + 1
+    lag = np.corrcoef(e[:-1][carried].ravel(), e[1:][carried].ravel())[0, 1]
+    assert abs(lag - rho) < 0.03, lag
+    # An episode's end draws afresh: uncorrelated with the noise before it (53 ends here: crashes,
+    # and first episodes cut short at their random clock offsets).
+    ended = done[1:]
+    assert ended.sum() >= 40
+    assert abs(np.corrcoef(e[:-1][ended].ravel(), e[1:][ended].ravel())[0, 1]) < 0.2
+    # The actions flown: z = mean + std * the noise of the step (kept as is where the episode went on).
+    from safeswarm.policies.networks import actor_input
+
+    lr = rs.learner
+    mean, log_std, _ = algo.actor.apply(lr.params.actor, actor_input(lr.obs_stats, traj["local"], algo.shared_rows))
+    used = (np.asarray(traj["z"]) - np.asarray(mean)) / np.exp(np.asarray(log_std))
+    np.testing.assert_allclose(used[~done], e[~done], atol=1e-4)
+    with pytest.raises(SafeSwarmError, match="noise_correlation"):
+        replace(cfg, noise_correlation=1.0).validate()
+    with pytest.raises(SafeSwarmError, match="noise_correlation"):
+        replace(cfg, algo="ppo").validate()
+    # Off (the default): no noise state at all, so run folders and checkpoints are as before.
+    assert MAPPO(LandingEnv(sc, 8, None, final_obs=True), TINY).init(jax.random.key(0)).noise is None
+
+
+def test_the_agent_specific_critic_reads_the_global_state_and_the_drones_own_observation():
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.train.mappo import MAPPO
+
+    sc = load("static")
+    env = LandingEnv(sc, 4, None, final_obs=True)
+    algo = MAPPO(env, replace(TINY, critic="specific"))
+    rs = algo.init(jax.random.key(0))
+    x = algo.critic_input(rs.obs)
+    assert algo.critic_size == env.state_size + env.obs_size and x.shape == (4, sc.n_drones, algo.critic_size)
+    np.testing.assert_array_equal(x[:, :, env.state_size:], rs.obs.local)
+    for d in range(sc.n_drones):
+        np.testing.assert_array_equal(x[:, d, :env.state_size], rs.obs.state)
+    assert algo.value(rs.learner, rs.obs).shape == (4, sc.n_drones)
+    with pytest.raises(SafeSwarmError, match="centralised critic"):
+        replace(TINY, critic="specific", algo="ippo").validate()

@@ -95,6 +95,9 @@ def test_marlander_trains_without_the_safety_layer_at_its_own_speed(tmp_path):
     assert _cli("train", "--algo", "marlander", *train_args(2)[1:], "--out", str(out)).wait(timeout=600) == 0
     config = json.loads((out / "config.json").read_text())
     assert config["safety"] is None and config["scenario"]["max_speed"] == 3.0
+    # Its own defaults (train.config.ALGO_DEFAULTS), recorded with the run.
+    assert (config["train"]["critic"], config["train"]["noise_correlation"], config["train"]["time_limit"]) == (
+        "specific", 0.9, "end")
     assert json.loads((out / "policy.json").read_text())["max_speed"] == 3.0
     # Evaluated, it flies the speed limit it learned, not the scenario's 1 m/s, and says so.
     from safeswarm.policies import as_flown
@@ -237,3 +240,10 @@ def test_td3_has_its_own_defaults_and_flags_still_win():
     assert (told.worlds, told.rollout, told.epochs) == (16, 64, 16)
     _, _, ppo, _ = _train_setup(parser.parse_args(["train", "--algo", "ppo", "--scenario", "obstacles"]))
     assert (ppo.worlds, ppo.rollout, ppo.epochs) == (1024, 16, 4)
+    _, _, mar, _ = _train_setup(parser.parse_args(["train", "--algo", "marlander", "--scenario", "static"]))
+    assert (mar.critic, mar.noise_correlation, mar.time_limit) == ("specific", 0.9, "end")
+    _, _, told, _ = _train_setup(parser.parse_args(["train", "--algo", "marlander", "--scenario", "static", "--critic",
+                                                    "agent", "--noise-correlation", "0", "--time-limit", "bootstrap"]))
+    assert (told.critic, told.noise_correlation, told.time_limit) == ("agent", 0.0, "bootstrap")
+    _, _, mappo, _ = _train_setup(parser.parse_args(["train", "--scenario", "static"]))
+    assert (mappo.critic, mappo.noise_correlation, mappo.time_limit) == ("agent", 0.0, "bootstrap")

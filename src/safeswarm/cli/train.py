@@ -25,7 +25,8 @@ def _train_setup(args: argparse.Namespace):
     cfg = TrainConfig(algo=args.algo, seed=args.seed, **ALGO_DEFAULTS.get(args.algo, {}))
     overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "epochs", "minibatches",
                                                "action_frame", "checkpoint_every", "devices", "init_actor", "critic", "time_limit",
-                                               "curriculum", "patience", "entropy", "actor")
+                                               "curriculum", "patience", "entropy", "actor",
+                                               "noise_correlation")
                  if getattr(args, k) is not None}
     if args.discount is not None:
         overrides["gamma"] = args.discount
@@ -161,10 +162,16 @@ def add_parsers(sub) -> None:
     tr.add_argument("--time-limit", choices=["bootstrap", "end"],
                     help="mappo/ippo/marlander: the episode's time limit is a cut-off whose return goes on "
                          "from the value of the state cut off (bootstrap), or the end of the episode (end, as "
-                         "rejax's learners have it) (default: bootstrap)")
-    tr.add_argument("--critic", choices=["agent", "world"],
-                    help="mappo/marlander: agent (the global state and the drone's id, a pass per drone) or "
-                         "world (a pass per world, a value per drone out: less work) (default: agent)")
+                         "rejax's learners have it) (default: bootstrap; marlander: end)")
+    tr.add_argument("--critic", choices=["agent", "world", "specific"],
+                    help="mappo/marlander: agent (the global state and the drone's id, a pass per drone), "
+                         "world (a pass per world, a value per drone out: less work) or specific (the global "
+                         "state and the drone's own observation, a pass per drone) (default: agent; marlander: "
+                         "specific)")
+    tr.add_argument("--noise-correlation", type=float, metavar="RHO",
+                    help="mappo/ippo/marlander: correlation of the exploration noise from one policy step to "
+                         "the next, in [0, 1) (0: white; 0.9: a deviation lasts about ten steps) (default: 0; "
+                         "marlander: 0.9)")
     tr.add_argument("--epochs", type=_positive_int, help="PPO passes over each rollout; td3: gradient steps per step of every "
                     "world (default: 4; td3: 64, one per transition)")
     tr.add_argument("--minibatches", type=_positive_int, help="minibatches per pass (default: 4)")

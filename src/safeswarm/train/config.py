@@ -9,12 +9,16 @@ from safeswarm.errors import SafeSwarmError
 ALGOS = ("mappo", "ippo", "marlander", "ppo", "td3")
 SINGLE_AGENT = ("ppo", "td3")
 """rejax's single-agent learners (`train.baselines`); the others are MAPPO's (`train.mappo`)."""
-ALGO_DEFAULTS = {"td3": {"worlds": 64, "rollout": 64, "epochs": 64}}
+ALGO_DEFAULTS = {"td3": {"worlds": 64, "rollout": 64, "epochs": 64},
+                 "marlander": {"critic": "specific", "noise_correlation": 0.9, "time_limit": "end"}}
 """Where a learner's own defaults differ from `TrainConfig`'s. TD3 (rejax's `num_epochs`: gradient
 steps per batch of `worlds` transitions) at one gradient step per transition: at the shared
 defaults (1,024 worlds, 4 steps per 1,024 transitions) it landed nothing in 930 updates and
-15 M environment steps on `obstacles`' solo stage (docs/learning.md)."""
-CRITICS = ("agent", "world")
+15 M environment steps on `obstacles`' solo stage. MARLander-style MARL (no safety layer) with
+the agent-specific critic, exploration noise correlated over about ten steps and the time limit
+as the episode's end: the only setting tried whose success among obstacles kept rising instead
+of sliding; its agent-id critic could not tell which drones would crash (docs/learning.md)."""
+CRITICS = ("agent", "world", "specific")
 TIME_LIMITS = ("bootstrap", "end")
 MARLANDER_MAX_SPEED = 3.0
 """m/s: MARLander's swarm flies at up to 3 m/s, with no safety layer between policy and drone."""
@@ -30,7 +34,9 @@ class TrainConfig:
     """mappo and marlander: agent — the critic reads the global state with the drone's one-hot
     id, one pass per drone (MAPPO's agent-specific state); world — one pass per world on the
     global state with one value out per drone (a quarter of the critic's work with 4 drones).
-    Minibatches then hold whole world-steps, every drone of each."""
+    Minibatches then hold whole world-steps, every drone of each. specific — the global state with
+    the drone's own observation beside it (Yu et al.'s agent-specific state, MAPPO 2022), so the
+    critic reads the drone's neighbours relative to it, as its actor does."""
     worlds: int = 1024
     """Environments stepped at once."""
     rollout: int = 16
@@ -55,6 +61,11 @@ class TrainConfig:
     pooled by attention (`policies.networks.NeighbourAttention`) — the same whatever their
     order. MAPPO, IPPO and marlander; stored with the policy."""
     init_log_std: float = -0.5
+    noise_correlation: float = 0.0
+    """mappo, ippo and marlander: correlation from one policy step to the next of the actor's
+    exploration noise, an AR(1) process of unit variance (0: white noise, as PPO has it; 0.9: a
+    deviation lasts about ten steps). Log-probabilities are the Gaussian's as ever, as gSDE's
+    correlated exploration is used with PPO (Raffin et al., 2022)."""
     action_frame: str = "pad"
     """pad: the actor's velocity is relative to its pad's (the drone is sent pad velocity +
     action), so it keeps up with a moving pad without having to learn to; world: the action is
@@ -118,12 +129,16 @@ class TrainConfig:
                 raise SafeSwarmError(f"{f}: must be > 0 (got {getattr(self, f)})")
         if not 0 < self.gamma <= 1:
             raise SafeSwarmError(f"discount (gamma): must be in (0, 1] (got {self.gamma})")
+        if not 0 <= self.noise_correlation < 1:
+            raise SafeSwarmError(f"noise_correlation: must be in [0, 1) (got {self.noise_correlation})")
+        if self.noise_correlation and self.algo in SINGLE_AGENT:
+            raise SafeSwarmError(f"noise_correlation: MAPPO's; rejax's --algo {self.algo} draws its own noise")
         if not 0 <= self.gae_lambda <= 1:
             raise SafeSwarmError(f"gae_lambda: must be in [0, 1] (got {self.gae_lambda})")
         if self.critic not in CRITICS:
             raise SafeSwarmError(f"critic: unknown {self.critic!r}; known: {', '.join(CRITICS)}")
-        if self.critic == "world" and self.algo not in ("mappo", "marlander"):
-            raise SafeSwarmError(f"critic: 'world' is a centralised critic; --algo {self.algo} has none")
+        if self.critic != "agent" and self.algo not in ("mappo", "marlander"):
+            raise SafeSwarmError(f"critic: {self.critic!r} is a centralised critic; --algo {self.algo} has none")
         if self.time_limit not in TIME_LIMITS:
             raise SafeSwarmError(f"time_limit: {self.time_limit!r}; known: {', '.join(TIME_LIMITS)}")
         from safeswarm.policies.networks import ACTION_FRAMES  # the policy file's own list; JAX only when checked

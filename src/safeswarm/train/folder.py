@@ -72,6 +72,7 @@ def prepare_folder(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, 
         previous["train"].setdefault("critic", "agent")
         previous["train"].setdefault("time_limit", "bootstrap")  # runs from before the option
         previous["train"].setdefault("actor", "mlp")
+        previous["train"].setdefault("noise_correlation", 0.0)
         previous["scenario"].setdefault("aerodynamics", {"ground_effect": False, "downwash": False})
         # Runs from before the curriculum trained on the scenario alone, to the end of their budget.
         for k, v in {"curriculum": False, "gate": 0.9, "gate_window": 5, "patience": 0, "lr_drops": 2}.items():

@@ -61,6 +61,7 @@ class RunnerState:
     obs: Observation
     key: Array
     update: Array  # () updates done
+    noise: Array | None = None  # (B, N, 3) each drone's exploration noise, with correlated noise only
 
 
 class MAPPO:
@@ -79,8 +80,10 @@ class MAPPO:
         self.shared_rows = shared_rows(cfg.actor, k)
         self.per_world = cfg.critic == "world"
         self.critic = Critic(cfg.hidden, outputs=self.n if self.per_world else None)
+        self.specific = cfg.critic == "specific"
         self.critic_size = (env.obs_size if cfg.algo == "ippo" else
-                            env.state_size if self.per_world else env.state_size + self.n)
+                            env.state_size if self.per_world else
+                            env.state_size + env.obs_size if self.specific else env.state_size + self.n)
         # Actor and critic clip their gradients each on its own: under one global norm, the
         # critic's large early errors (landing bonus, crash penalty) shrank the actor's steps too.
         own = lambda: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr, eps=1e-5))
@@ -94,17 +97,20 @@ class MAPPO:
         if self.per_world:
             return obs.state
         b = obs.state.shape[0]
-        ids = jnp.broadcast_to(jnp.eye(self.n), (b, self.n, self.n))
-        return jnp.concatenate([jnp.broadcast_to(obs.state[:, None], (b, self.n, obs.state.shape[-1])), ids], -1)
+        own = obs.local if self.specific else jnp.broadcast_to(jnp.eye(self.n), (b, self.n, self.n))
+        return jnp.concatenate([jnp.broadcast_to(obs.state[:, None], (b, self.n, obs.state.shape[-1])), own], -1)
 
     def actor_obs(self, local: Array) -> Array:
         """What the actor reads of the local observations (and its normaliser learns from)."""
         return in_frame(jnp, local, self.cfg.frame)
 
-    def act(self, params: Params, stats: RunningStats, local: Array, key: Array | None):
-        """(z, action, gains) for local observations; key None: the mean action (deterministic)."""
+    def act(self, params: Params, stats: RunningStats, local: Array, key: Array | None, noise: Array | None = None):
+        """(z, action, gains) for local observations; key None: the mean action (deterministic);
+        `noise`: the standard normal draw to use instead of one from `key`."""
         mean, log_std, logits = self.actor.apply(params.actor, actor_input(stats, self.actor_obs(local), self.shared_rows))
-        z = mean if key is None else mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+        if noise is None and key is not None:
+            noise = jax.random.normal(key, mean.shape)
+        z = mean if noise is None else mean + jnp.exp(log_std) * noise
         gains = alpha_from_logits(jnp, self.env.safety, logits) if self.cfg.barriernet else None
         action = velocity_command(jnp, self.scale * jnp.tanh(z), local, self.cfg.frame, self.scale)
         return z, action, gains, mean, log_std
@@ -132,7 +138,11 @@ class MAPPO:
         learner = Learner(params=params, opt_state=self.tx.init(params),
                           obs_stats=RunningStats.create(self.env.obs_size),
                           critic_stats=RunningStats.create(self.critic_size), value_stats=RunningStats.create(1))
-        return RunnerState(learner=learner, env_state=env_state, obs=obs, key=key, update=jnp.array(0))
+        noise = None
+        if self.cfg.noise_correlation > 0:
+            noise = jax.random.normal(jax.random.fold_in(self._local_key(k_off) if local else k_off, 1),
+                                      env_state.status.shape + (3,))
+        return RunnerState(learner=learner, env_state=env_state, obs=obs, key=key, update=jnp.array(0), noise=noise)
 
     # -- one iteration ------------------------------------------------------------------------
     # -- across devices -----------------------------------------------------------------------
@@ -156,7 +166,8 @@ class MAPPO:
         if isinstance(tree, RunnerState):
             rep = lambda t: jax.tree.map(lambda _: P(), t)
             return RunnerState(learner=rep(tree.learner), env_state=jax.tree.map(by_shape, tree.env_state),
-                               obs=jax.tree.map(lambda _: P("d"), tree.obs), key=P(), update=P())
+                               obs=jax.tree.map(lambda _: P("d"), tree.obs), key=P(), update=P(),
+                               noise=None if tree.noise is None else P("d"))
         if isinstance(tree, tuple):
             return tuple(self._specs(t, batched_size) for t in tree)
         return jax.tree.map(lambda _: P(), tree)  # a key, or the metrics
@@ -201,15 +212,26 @@ class MAPPO:
         # state, scalars for the metrics.
         return rs, {k: jax.ShapeDtypeStruct((), jnp.float32) for k in METRICS}
 
-    def rollout(self, lr: "Learner", env_state, obs: Observation, key: Array):
+    def rollout(self, lr: "Learner", env_state, obs: Observation, key: Array, noise: Array | None = None):
         """`cfg.rollout` steps of every world under the current policy, through the filter:
         ((env_state, obs) after them, the trajectory). Pure; `_iterate` runs it, and
-        `bench train` times it alone."""
+        `bench train` times it alone. `noise`: with `cfg.noise_correlation` > 0, each drone's
+        exploration noise before the first step (the trajectory's "noise" holds it after each)."""
         cfg, env = self.cfg, self.env
+        rho = cfg.noise_correlation
 
         def step(carry, key):
-            s, obs = carry
-            z, action, gains, mean, log_std = self.act(lr.params, lr.obs_stats, obs.local, key)
+            s, obs = carry[:2]
+            if rho > 0:
+                # Exploration noise correlated in time (an AR(1) process of unit variance): a
+                # velocity command's deviation then lasts about 1 / (1 - rho) steps, long enough
+                # for a drone whose reference slews at 2 m/s^2 to move aside at all; white noise
+                # averages out within a few steps. A new episode starts from a fresh draw.
+                key, k_fresh = jax.random.split(key)
+                eps = rho * carry[2] + jnp.sqrt(1 - rho ** 2) * jax.random.normal(key, carry[2].shape)
+                z, action, gains, mean, log_std = self.act(lr.params, lr.obs_stats, obs.local, None, eps)
+            else:
+                z, action, gains, mean, log_std = self.act(lr.params, lr.obs_stats, obs.local, key)
             v = self.value(lr, obs)
             s, nxt, reward, done, info = env.step(s, action, gains)
             reward = reward - cfg.correction_penalty * info.filtered.correction ** 2
@@ -221,16 +243,24 @@ class MAPPO:
                        touched=info.final.landed, error=jnp.where(info.final.landed, info.final.error, 0.0),
                        time=jnp.where(info.final.landed, info.final.time, 0.0),
                        intervened=info.filtered.changed & obs.active, landed=info.agent_landed)
+            if rho > 0:
+                eps = jnp.where(done[:, None, None], jax.random.normal(k_fresh, eps.shape), eps)
+                out["noise"] = eps
+                return (s, nxt, eps), out
             return (s, nxt), out
 
-        return jax.lax.scan(step, (env_state, obs), jax.random.split(key, cfg.rollout))
+        carry = (env_state, obs) if rho == 0 else (env_state, obs, noise)
+        (env_state, obs, *_), traj = jax.lax.scan(step, carry, jax.random.split(key, cfg.rollout))
+        return (env_state, obs), traj
 
     def _iterate(self, rs: RunnerState, lr_scale: Array | float = 1.0) -> tuple[RunnerState, dict]:
         key, k_roll, k_upd = jax.random.split(rs.key, 3)
         k_roll, k_upd = self._local_key(k_roll), self._local_key(k_upd)
-        (env_state, obs), traj = self.rollout(rs.learner, rs.env_state, rs.obs, k_roll)
+        (env_state, obs), traj = self.rollout(rs.learner, rs.env_state, rs.obs, k_roll, rs.noise)
+        noise = traj.pop("noise")[-1] if "noise" in traj else None
         learner, metrics = self.learn(rs.learner, traj, obs, k_upd, lr_scale)
-        return RunnerState(learner=learner, env_state=env_state, obs=obs, key=key, update=rs.update + 1), metrics
+        return RunnerState(learner=learner, env_state=env_state, obs=obs, key=key, update=rs.update + 1,
+                           noise=noise), metrics
 
     def learn(self, lr: "Learner", traj: dict, obs: Observation, k_upd: Array,
               lr_scale: Array | float = 1.0) -> tuple["Learner", dict]:
