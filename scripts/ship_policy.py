@@ -26,13 +26,17 @@ def main() -> int:
     ap.add_argument("name")
     ap.add_argument("--command", required=True, help="the exact command that trained the run")
     ap.add_argument("--episodes", type=int, default=1000)
+    ap.add_argument("--scenario", help="the scenario it is shipped for and evaluated on, where it is not the one "
+                                       "the run trained on (default: the run's own)")
     ap.add_argument("--trained-revision", help="the code revision the run was trained with, where it is not "
                                                "the one shipping it (default: the same)")
+    ap.add_argument("--note", help="a line for origin.json: how the policy came to be shipped for this scenario")
     args = ap.parse_args()
     configure_jax()
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.evaluation.runner import run_episodes
     from safeswarm.evaluation.summary import format_table, summarize
+    from safeswarm.files import write_text_atomic
     from safeswarm.policies.learned import load_policy
     from safeswarm.policies.pretrained import root
     from safeswarm.safety import SafetyConfig
@@ -41,6 +45,16 @@ def main() -> int:
 
     config = json.loads((args.run / "config.json").read_text())
     sc = from_dict(Scenario, config["scenario"]).validate()
+    if args.scenario:
+        from safeswarm.errors import SafeSwarmError
+        from safeswarm.policies import as_flown
+        from safeswarm.scenario import load
+
+        try:  # flown as `eval` flies it: at the speed limit the policy learned
+            sc = as_flown(load(args.scenario), str(args.run))
+        except SafeSwarmError as e:
+            print(f"ship_policy: {e}", file=sys.stderr)
+            return 2
     meta = json.loads((args.run / "policy.json").read_text())
     target = root() / args.name
     if target.exists():
@@ -53,14 +67,15 @@ def main() -> int:
     print(format_table(summary))
     revision = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     origin = {"name": args.name, "command": args.command, "revision": revision,
-              **({"trained_revision": args.trained_revision} if args.trained_revision else {}), "scenario": sc.name,
+              **({"trained_revision": args.trained_revision} if args.trained_revision else {}),
+              **({"note": args.note} if args.note else {}), "scenario": sc.name,
               "safety": "cbf" if config["safety"] else "none",
               "evaluation": {"command": f"safeswarm eval --policy pretrained:{args.name} --scenario {sc.name} "
                                         f"{'' if config['safety'] else '--safety none '}--episodes {args.episodes} --seed 0",
                              **{k: summary[k] for k in ("episodes", "success_rate", "success_ci95",
                                                         "drone_success_rate", "precision_cm", "time_s",
                                                         "collision_rate", "collisions")}}}
-    (target / "origin.json").write_text(json.dumps(origin, indent=2) + "\n")
+    write_text_atomic(target / "origin.json", json.dumps(origin, indent=2) + "\n")
     print(f"shipped {target}")
     return 0
 
