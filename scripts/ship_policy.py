@@ -34,28 +34,26 @@ def main() -> int:
     args = ap.parse_args()
     configure_jax()
     from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.errors import SafeSwarmError
     from safeswarm.evaluation.runner import run_episodes
     from safeswarm.evaluation.summary import format_table, summarize
     from safeswarm.files import write_text_atomic
+    from safeswarm.policies import as_flown
     from safeswarm.policies.learned import load_policy
     from safeswarm.policies.pretrained import root
     from safeswarm.safety import SafetyConfig
-    from safeswarm.scenario import from_dict
+    from safeswarm.scenario import from_dict, load
     from safeswarm.scenario.spec import Scenario
 
-    config = json.loads((args.run / "config.json").read_text())
-    sc = from_dict(Scenario, config["scenario"]).validate()
-    if args.scenario:
-        from safeswarm.errors import SafeSwarmError
-        from safeswarm.policies import as_flown
-        from safeswarm.scenario import load
-
-        try:  # flown as `eval` flies it: at the speed limit the policy learned
+    try:  # everything read and checked before the shipped folder it replaces is removed
+        config = json.loads((args.run / "config.json").read_text())
+        meta = json.loads((args.run / "policy.json").read_text())
+        sc = from_dict(Scenario, config["scenario"]).validate()
+        if args.scenario:  # flown as `eval` flies it: at the speed limit the policy learned
             sc = as_flown(load(args.scenario), str(args.run))
-        except SafeSwarmError as e:
-            print(f"ship_policy: {e}", file=sys.stderr)
-            return 2
-    meta = json.loads((args.run / "policy.json").read_text())
+    except (SafeSwarmError, OSError, ValueError, KeyError) as e:
+        print(f"ship_policy: {args.run}: {e}", file=sys.stderr)
+        return 2
     target = root() / args.name
     if target.exists():
         shutil.rmtree(target)
