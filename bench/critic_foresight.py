@@ -65,9 +65,7 @@ def main() -> int:
     parts = []
     for _ in range(10):  # 10 rollouts of 16 steps: most first episodes end within them
         key, k = jax.random.split(key)
-        (s, o), tr = roll(learner, s, o, k, noise)
-        if noise is not None:
-            noise = tr["noise"][-1]
+        (s, o, noise), tr = roll(learner, s, o, k, noise)
         parts.append({name: np.asarray(tr[name]) for name in keep})
     tr = {name: np.concatenate([p[name] for p in parts]) for name in keep}
     steps = tr["done"].shape[0]

@@ -84,7 +84,7 @@ def run(args) -> None:
             rollout = jax.jit(lambda lr, s, o, k, a=algo: (a.rollout(lr, s, o, k), jax.random.split(k)[0]))
 
             def roll(lr, s, o, k, rollout=rollout):
-                ((s, o), _), k = rollout(lr, s, o, k)
+                ((s, o, _), _), k = rollout(lr, s, o, k)
                 return lr, s, o, k
 
             outs[name] = rollout(lr, rs.env_state, rs.obs, rs.key)[0][1]["reward"]

@@ -233,11 +233,11 @@ def main() -> int:
     ap.add_argument("--json", help="also write the rows to this file")
     args = ap.parse_args()
     if args.json:
-        from safeswarm.cli.common import _check_writable
+        from safeswarm.cli.common import check_writable
         from safeswarm.errors import SafeSwarmError
 
         try:  # refused before the roll-call's minutes, as the commands it calls refuse theirs
-            _check_writable(args.json)
+            check_writable(args.json)
         except SafeSwarmError as e:
             print(f"hostile_families: {e}", file=sys.stderr)
             return 2

@@ -393,8 +393,9 @@ def test_correlated_exploration_noise_is_an_ar1_process_of_unit_variance_fresh_a
     cfg = replace(TINY, worlds=256, rollout=64, noise_correlation=rho)
     algo = MAPPO(LandingEnv(sc, cfg.worlds, None, final_obs=True), cfg)
     rs = algo.init(jax.random.key(0))
-    (_, _), traj = jax.jit(algo.rollout)(rs.learner, rs.env_state, rs.obs, rs.key, rs.noise)
+    (_, _, last), traj = jax.jit(algo.rollout)(rs.learner, rs.env_state, rs.obs, rs.key, rs.noise)
     e = np.asarray(traj["noise"])  # (T, B, N, 3): after each step
+    np.testing.assert_array_equal(np.asarray(last), e[-1])  # the next rollout starts where this one left off
     done = np.asarray(traj["done"])
     assert abs(e.var() - 1) < 0.05
     carried = ~done[1:]  # worlds whose episode went on from step t to t + 1

@@ -38,7 +38,7 @@ def throughput_timers(sc: Scenario, cfg: TrainConfig, devices: int, safety: Safe
         rollout = jax.jit(lambda lr, s, o, k: (algo.rollout(lr, s, o, k), jax.random.split(k)[0]))
 
         def roll(lr, s, o, k):
-            ((s, o), _), k = rollout(lr, s, o, k)
+            ((s, o, _), _), k = rollout(lr, s, o, k)
             return lr, s, o, k
 
         timers["rollout_s"] = StepTimer(roll, (rs.learner, rs.env_state, rs.obs, rs.key), thread=True)

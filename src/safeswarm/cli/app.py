@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from safeswarm.cli import bench, deploy, evaluate, report, reproduce, scenario, train
-from safeswarm.cli.common import _check_writable, _devices_for, _Parser
+from safeswarm.cli.common import _devices_for, _Parser, check_writable
 from safeswarm.errors import SafeSwarmError
 
 
@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
                                  "a host device per core is the most that helps")
         configure_jax(host_devices=most)
         if getattr(args, "json", None):  # every command's --json, checked before any work
-            _check_writable(args.json)
+            check_writable(args.json)
         return args.func(args)
     except SafeSwarmError as err:
         print(f"safeswarm: error: {err}", file=sys.stderr)

@@ -155,7 +155,7 @@ def _safety(name: str):
     return SafetyConfig() if name == "cbf" else None
 
 
-def _check_writable(path: str, flag: str = "--json") -> None:
+def check_writable(path: str, flag: str = "--json") -> None:
     """Refuse an output file that cannot be written before any work is done."""
     import os
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from safeswarm.cli.common import _check_writable
+from safeswarm.cli.common import check_writable
 from safeswarm.errors import SafeSwarmError
 
 ABOUT = dict(
@@ -44,7 +44,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     if not run.is_dir():
         raise SafeSwarmError(f"report {args.run}: no such run folder")
     if args.out:
-        _check_writable(args.out, "--out")
+        check_writable(args.out, "--out")
     if (run / "flight.json").is_file():
         from safeswarm.report.flight import flight_figure
 

@@ -214,9 +214,10 @@ class MAPPO:
 
     def rollout(self, lr: "Learner", env_state, obs: Observation, key: Array, noise: Array | None = None):
         """`cfg.rollout` steps of every world under the current policy, through the filter:
-        ((env_state, obs) after them, the trajectory). Pure; `_iterate` runs it, and
+        ((env_state, obs, noise) after them, the trajectory). Pure; `_iterate` runs it, and
         `bench train` times it alone. `noise`: with `cfg.noise_correlation` > 0, each drone's
-        exploration noise before the first step (the trajectory's "noise" holds it after each)."""
+        exploration noise before the first step, and after the last in the result (None
+        without; the trajectory's "noise" records it after each step)."""
         cfg, env = self.cfg, self.env
         rho = cfg.noise_correlation
 
@@ -250,14 +251,14 @@ class MAPPO:
             return (s, nxt), out
 
         carry = (env_state, obs) if rho == 0 else (env_state, obs, noise)
-        (env_state, obs, *_), traj = jax.lax.scan(step, carry, jax.random.split(key, cfg.rollout))
-        return (env_state, obs), traj
+        (env_state, obs, *rest), traj = jax.lax.scan(step, carry, jax.random.split(key, cfg.rollout))
+        return (env_state, obs, rest[0] if rest else None), traj
 
     def _iterate(self, rs: RunnerState, lr_scale: Array | float = 1.0) -> tuple[RunnerState, dict]:
         key, k_roll, k_upd = jax.random.split(rs.key, 3)
         k_roll, k_upd = self._local_key(k_roll), self._local_key(k_upd)
-        (env_state, obs), traj = self.rollout(rs.learner, rs.env_state, rs.obs, k_roll, rs.noise)
-        noise = traj.pop("noise")[-1] if "noise" in traj else None
+        (env_state, obs, noise), traj = self.rollout(rs.learner, rs.env_state, rs.obs, k_roll, rs.noise)
+        traj.pop("noise", None)  # a record for inspection; the learner does not read it
         learner, metrics = self.learn(rs.learner, traj, obs, k_upd, lr_scale)
         return RunnerState(learner=learner, env_state=env_state, obs=obs, key=key, update=rs.update + 1,
                            noise=noise), metrics
