@@ -8,6 +8,7 @@ from dataclasses import replace
 
 import pytest
 
+from safeswarm.errors import SafeSwarmError
 from safeswarm.scenario import load
 from safeswarm.scenario.io import from_dict, to_dict
 from safeswarm.scenario.spec import Scenario
@@ -121,6 +122,12 @@ def test_the_stage_advances_at_its_gate_shows_everywhere_and_resumes(tmp_path, m
     resumed = train(sc, cfg, None, tmp_path / "b", progress=False)
     keys = ("reward", "value_loss", "success_rate", "stage")
     assert [[m[k] for k in keys] for m in straight] == [[m[k] for k in keys] for m in resumed]
+    # A checkpoint on a stage this version plans otherwise is refused, with nothing written.
+    before = (tmp_path / "b" / "metrics.jsonl").read_bytes()
+    monkeypatch.setattr(curriculum, "stages", lambda sc: [curriculum.Stage(n, sc) for n in ("solo", "swarm", sc.name)])
+    with pytest.raises(SafeSwarmError, match="'obstacles', but this run's stages are solo -> swarm -> obstacles"):
+        train(sc, replace(cfg, updates=8), None, tmp_path / "b", progress=False)
+    assert (tmp_path / "b" / "metrics.jsonl").read_bytes() == before
 
 
 def test_the_last_stage_drops_the_learning_rate_then_ends_on_a_plateau(tmp_path, monkeypatch):

@@ -6,7 +6,17 @@ import argparse
 import sys
 from pathlib import Path
 
-from safeswarm.cli.common import SCENARIO_ARG, _check_fits, _non_negative_number, _positive_int, _positive_number, _safety, _seed
+from safeswarm.cli.common import (
+    SCENARIO_ARG,
+    _check_fits,
+    _layer_sizes,
+    _non_negative_int,
+    _non_negative_number,
+    _positive_int,
+    _positive_number,
+    _safety,
+    _seed,
+)
 from safeswarm.errors import SafeSwarmError
 from safeswarm.train.sweep import TRAIN_OPTIONS as SWEEP_OPTIONS  # plain Python: no JAX behind it
 
@@ -26,7 +36,7 @@ def _train_setup(args: argparse.Namespace):
     overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "epochs", "minibatches",
                                                "action_frame", "checkpoint_every", "devices", "init_actor", "critic", "time_limit",
                                                "curriculum", "patience", "entropy", "actor",
-                                               "noise_correlation")
+                                               "noise_correlation", "hidden", "critic_warmup")
                  if getattr(args, k) is not None}
     if args.discount is not None:
         overrides["gamma"] = args.discount
@@ -175,6 +185,12 @@ def add_parsers(sub) -> None:
     tr.add_argument("--epochs", type=_positive_int, help="PPO passes over each rollout; td3: gradient steps per step of every "
                     "world (default: 4; td3: 64, one per transition)")
     tr.add_argument("--minibatches", type=_positive_int, help="minibatches per pass (default: 4)")
+    tr.add_argument("--critic-warmup", type=_non_negative_int, metavar="UPDATES",
+                    help="mappo/ippo/marlander: updates at the start of each stage after the first (and of a run "
+                         "from --init-actor) in which only the fresh critic learns (default: 0)")
+    tr.add_argument("--hidden", type=_layer_sizes, metavar="W,W",
+                    help="widths of the actor's and critic's hidden layers (default: 128,128; td3: rejax's 64,64, "
+                         "fixed)")
     tr.add_argument("--checkpoint-every", type=_positive_int, help="updates between checkpoints (default: 10)")
     tr.add_argument("--devices", type=_positive_int,
                     help="XLA host devices sharing the worlds, data parallel (default: every core this "

@@ -42,6 +42,7 @@ from safeswarm.train.folder import (
     prepare_folder,
     resumed_course,
     resumed_history,
+    resumed_stage,
 )
 
 EVAL_EPISODES = 256
@@ -212,7 +213,7 @@ def train_single_agent(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | No
     check_init_actor(cfg)
     plan = curriculum.stages(sc) if cfg.curriculum else [curriculum.Stage(sc.name, sc)]
     meta = checkpoint.read_meta(out, "checkpoint") if (out / "checkpoint.json").exists() else {}
-    index = min(int(meta.get("stage", 0)), len(plan) - 1)
+    index = resumed_stage(out, meta, plan)
     env, algo, ts, evaluate = _stage_learner(plan[index], index, cfg, safety)
     if cfg.init_actor and not meta:
         ts = start_actor_from(Path(cfg.init_actor), algo, ts, env.env, cfg)

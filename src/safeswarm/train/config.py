@@ -61,6 +61,9 @@ class TrainConfig:
     pooled by attention (`policies.networks.NeighbourAttention`) — the same whatever their
     order. MAPPO, IPPO and marlander; stored with the policy."""
     init_log_std: float = -0.5
+    critic_warmup: int = 0
+    """mappo/ippo/marlander: updates at the start of each stage after the first (and of a run
+    from --init-actor) in which only the fresh critic learns, the actor held as it is."""
     noise_correlation: float = 0.0
     """mappo, ippo and marlander: correlation from one policy step to the next of the actor's
     exploration noise, an AR(1) process of unit variance (0: white noise, as PPO has it; 0.9: a
@@ -129,6 +132,10 @@ class TrainConfig:
                 raise SafeSwarmError(f"{f}: must be > 0 (got {getattr(self, f)})")
         if not 0 < self.gamma <= 1:
             raise SafeSwarmError(f"discount (gamma): must be in (0, 1] (got {self.gamma})")
+        if self.critic_warmup < 0:
+            raise SafeSwarmError(f"critic_warmup: must be >= 0 (got {self.critic_warmup})")
+        if self.critic_warmup and self.algo in SINGLE_AGENT:
+            raise SafeSwarmError(f"critic_warmup: MAPPO's; rejax's --algo {self.algo} has its own loop")
         if not 0 <= self.noise_correlation < 1:
             raise SafeSwarmError(f"noise_correlation: must be in [0, 1) (got {self.noise_correlation})")
         if self.noise_correlation and self.algo in SINGLE_AGENT:
@@ -153,6 +160,8 @@ class TrainConfig:
             raise SafeSwarmError(f"actor: {self.actor!r} is MAPPO's; rejax's --algo {self.algo} has an MLP actor")
         if not self.hidden or min(self.hidden) < 1:
             raise SafeSwarmError(f"hidden: layer sizes must be >= 1 (got {list(self.hidden)})")
+        if self.algo == "td3" and tuple(self.hidden) != TrainConfig.hidden:
+            raise SafeSwarmError(f"hidden: rejax's TD3 fixes its networks at 64 x 64 (got {list(self.hidden)})")
         return self
 
     @property

@@ -94,6 +94,17 @@ def resumed_history(log_path: Path, done: int) -> list[dict]:
     return history
 
 
+def resumed_stage(out: Path, meta: dict, plan: list[curriculum.Stage]) -> int:
+    """The stage a checkpointed run was on, in `plan`; a run whose checkpoint names another
+    stage there (made by a version that planned other stages) is refused, not resumed astray."""
+    index = int(meta.get("stage", 0))
+    name = meta.get("stage_name")
+    if index >= len(plan) or (name is not None and name != plan[index].name):
+        raise SafeSwarmError(f"{out}: its checkpoint is on stage {meta.get('stage')} {name!r}, but this run's "
+                             f"stages are {' -> '.join(st.name for st in plan)}: start it afresh in a new folder")
+    return index
+
+
 def resumed_course(out: Path, plan: list[curriculum.Stage], cfg: TrainConfig, meta: dict, history: list[dict],
                    every: int = 1) -> curriculum.Course:
     """Where the run in `out` stands on its stages, from its checkpoint's `meta`, its metrics
@@ -147,7 +158,11 @@ def describe_plan(plan: list[curriculum.Stage], cfg: TrainConfig, every: int = 1
     end = (f"; ends earlier once {plan[-1].name} has met the gate and its success, precision and landing time "
            f"stop improving for "
            f"{cfg.patience} updates after {cfg.lr_drops} learning-rate drop(s) (x1/3 each)" if cfg.patience else "")
-    return f"stages: {names}{gate}; budget {cfg.updates} updates in all{end}"
+    warm = ""
+    if cfg.critic_warmup and (len(plan) > 1 or cfg.init_actor):
+        which = "each stage" if cfg.init_actor else "each stage after the first"
+        warm = f"; the first {cfg.critic_warmup} updates of {which} train the fresh critic alone"
+    return f"stages: {names}{gate}{warm}; budget {cfg.updates} updates in all{end}"
 
 
 class RunRecord:

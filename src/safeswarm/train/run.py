@@ -34,6 +34,7 @@ from safeswarm.train.folder import (
     refuse_other_actor,
     resumed_course,
     resumed_history,
+    resumed_stage,
 )
 from safeswarm.train.mappo import MAPPO, METRICS
 
@@ -85,7 +86,7 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
     meta: dict = {}
     if (out / "checkpoint.json").exists():
         meta = checkpoint.read_meta(out, "checkpoint")
-    index = min(int(meta.get("stage", 0)), len(plan) - 1)
+    index = resumed_stage(out, meta, plan)
     env, algo, rs = _stage_runner(plan[index], index, cfg, safety)
     if cfg.init_actor and not meta:
         rs = rs.replace(learner=start_actor_from(Path(cfg.init_actor), rs.learner, env, cfg))
@@ -105,7 +106,10 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
     steps = history[-1]["agent_steps"] if history else 0
     with RunRecord(out, f"train {sc.name}", cfg, plan, history, start, steps, "upd", progress) as record:
         for u in range(start, end):
-            rs, metrics = algo.iterate(rs, course.lr_scale)
+            # A fresh critic (each stage after the first, or beside a start actor) learns alone
+            # first: its early advantages are noise, and the actor they steer unlearns its flight.
+            fresh = course.index > 0 or bool(cfg.init_actor)
+            rs, metrics = algo.iterate(rs, course.lr_scale, actor=not (fresh and course.stage_updates < cfg.critic_warmup))
             steps += cfg.worlds * cfg.rollout * env.n_agents
             m = {k: float(v) for k, v in jax.device_get(metrics).items()}
             m.update(record.stamp(u + 1, steps, course))
