@@ -421,43 +421,6 @@ def test_correlated_exploration_noise_is_an_ar1_process_of_unit_variance_fresh_a
     assert MAPPO(LandingEnv(sc, 8, None, final_obs=True), TINY).init(jax.random.key(0)).noise is None
 
 
-def test_critic_warmup_holds_the_actor_while_the_fresh_critic_learns(tmp_path, monkeypatch):
-    """With actor=False an update changes the critic and the optimiser's state but not the actor;
-    in a run the held updates are the first `critic_warmup` of each stage after the first."""
-    from safeswarm.env.landing_env import LandingEnv
-    from safeswarm.train import curriculum
-    from safeswarm.train.mappo import MAPPO
-
-    sc = load("single")
-    algo = MAPPO(LandingEnv(sc, TINY.worlds, None, final_obs=True), TINY)
-    rs = algo.init(jax.random.key(0))
-    held, _ = algo.iterate(rs, 1.0, actor=False)
-    moved, _ = algo.iterate(rs, 1.0, actor=True)
-    same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
-    assert same(held.learner.params.actor, rs.learner.params.actor)
-    assert not same(moved.learner.params.actor, rs.learner.params.actor)
-    assert not same(held.learner.params.critic, rs.learner.params.critic)
-    assert same(held.learner.params.critic, moved.learner.params.critic)  # the critic's step is the same
-    assert not same(held.learner.opt_state, rs.learner.opt_state)
-    # In a run: a stand-in gate moves `obstacles` on after two updates; the next stage's first
-    # two are held (the actor the solo stage left, flown on), its third moves it.
-    seen = []
-    real = MAPPO.iterate
-
-    def spy(self, rs, lr_scale=1.0, actor=True):
-        seen.append(actor)
-        return real(self, rs, lr_scale, actor)
-
-    monkeypatch.setattr(MAPPO, "iterate", spy)
-    monkeypatch.setattr(curriculum, "gate_met", lambda success, gate, window: len(success) >= 2)
-    monkeypatch.setattr(curriculum, "STAGE_SETTLE", 0)
-    train(load("obstacles"), replace(TINY, updates=5, patience=0, critic_warmup=2), None, tmp_path / "r",
-          progress=False)
-    assert seen == [True, True, False, False, True]
-    with pytest.raises(SafeSwarmError, match="critic_warmup"):
-        replace(TINY, algo="ppo", critic_warmup=3).validate()
-
-
 def test_the_agent_specific_critic_reads_the_global_state_and_the_drones_own_observation():
     from safeswarm.env.landing_env import LandingEnv
     from safeswarm.train.mappo import MAPPO

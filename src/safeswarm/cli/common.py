@@ -131,13 +131,6 @@ def _non_negative_number(text: str) -> float:
     return _number(text, zero=True)
 
 
-def _non_negative_int(text: str) -> int:
-    value = _whole_number(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
 def _positive_int(text: str) -> int:
     value = _whole_number(text)
     if value < 1:
@@ -147,7 +140,7 @@ def _positive_int(text: str) -> int:
 
 def _layer_sizes(text: str) -> tuple[int, ...]:
     """A comma-separated list of positive whole numbers: hidden layer widths, e.g. 256,256."""
-    parts = [p for p in text.split(",")]
+    parts = text.split(",")
     if not text.strip() or any(not p.strip() for p in parts):
         raise argparse.ArgumentTypeError(f"expected widths separated by commas, e.g. 256,256 (got {text!r})")
     return tuple(_positive_int(p.strip()) for p in parts)

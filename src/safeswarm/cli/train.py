@@ -10,7 +10,6 @@ from safeswarm.cli.common import (
     SCENARIO_ARG,
     _check_fits,
     _layer_sizes,
-    _non_negative_int,
     _non_negative_number,
     _positive_int,
     _positive_number,
@@ -36,7 +35,7 @@ def _train_setup(args: argparse.Namespace):
     overrides = {k: getattr(args, k) for k in ("worlds", "rollout", "updates", "lr", "epochs", "minibatches",
                                                "action_frame", "checkpoint_every", "devices", "init_actor", "critic", "time_limit",
                                                "curriculum", "patience", "entropy", "actor",
-                                               "noise_correlation", "hidden", "critic_warmup")
+                                               "noise_correlation", "hidden", "gae_lambda")
                  if getattr(args, k) is not None}
     if args.discount is not None:
         overrides["gamma"] = args.discount
@@ -162,6 +161,9 @@ def add_parsers(sub) -> None:
                     help="weight of the policy's entropy bonus in the PPO loss (default: 0)")
     tr.add_argument("--discount", type=_positive_number,
                     help="the return's discount per policy step, in (0, 1] (default: 0.99)")
+    tr.add_argument("--gae-lambda", type=_non_negative_number, metavar="LAMBDA",
+                    help="GAE's lambda (not td3), in [0, 1]: how far the advantage reads actual "
+                         "rewards before the critic's estimate (default: 0.95)")
     tr.add_argument("--action-frame", choices=["pad", "world", "heading"],
                     help="pad: the policy's velocity is relative to its pad's, so it keeps up with moving pads; "
                          "world: the velocity itself; the same on static pads; heading: pad, with the actor's "
@@ -185,9 +187,6 @@ def add_parsers(sub) -> None:
     tr.add_argument("--epochs", type=_positive_int, help="PPO passes over each rollout; td3: gradient steps per step of every "
                     "world (default: 4; td3: 64, one per transition)")
     tr.add_argument("--minibatches", type=_positive_int, help="minibatches per pass (default: 4)")
-    tr.add_argument("--critic-warmup", type=_non_negative_int, metavar="UPDATES",
-                    help="mappo/ippo/marlander: updates at the start of each stage after the first (and of a run "
-                         "from --init-actor) in which only the fresh critic learns (default: 0)")
     tr.add_argument("--hidden", type=_layer_sizes, metavar="W,W",
                     help="widths of the actor's and critic's hidden layers (default: 128,128; td3: rejax's 64,64, "
                          "fixed)")

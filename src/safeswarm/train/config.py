@@ -20,6 +20,8 @@ as the episode's end: the only setting tried whose success among obstacles kept 
 of sliding; its agent-id critic could not tell which drones would crash (docs/learning.md)."""
 CRITICS = ("agent", "world", "specific")
 TIME_LIMITS = ("bootstrap", "end")
+MAX_WIDTH = 4096
+"""Widest hidden layer taken: a typo's billion-unit layer is refused, not allocated."""
 MARLANDER_MAX_SPEED = 3.0
 """m/s: MARLander's swarm flies at up to 3 m/s, with no safety layer between policy and drone."""
 
@@ -61,9 +63,6 @@ class TrainConfig:
     pooled by attention (`policies.networks.NeighbourAttention`) — the same whatever their
     order. MAPPO, IPPO and marlander; stored with the policy."""
     init_log_std: float = -0.5
-    critic_warmup: int = 0
-    """mappo/ippo/marlander: updates at the start of each stage after the first (and of a run
-    from --init-actor) in which only the fresh critic learns, the actor held as it is."""
     noise_correlation: float = 0.0
     """mappo, ippo and marlander: correlation from one policy step to the next of the actor's
     exploration noise, an AR(1) process of unit variance (0: white noise, as PPO has it; 0.9: a
@@ -132,10 +131,6 @@ class TrainConfig:
                 raise SafeSwarmError(f"{f}: must be > 0 (got {getattr(self, f)})")
         if not 0 < self.gamma <= 1:
             raise SafeSwarmError(f"discount (gamma): must be in (0, 1] (got {self.gamma})")
-        if self.critic_warmup < 0:
-            raise SafeSwarmError(f"critic_warmup: must be >= 0 (got {self.critic_warmup})")
-        if self.critic_warmup and self.algo in SINGLE_AGENT:
-            raise SafeSwarmError(f"critic_warmup: MAPPO's; rejax's --algo {self.algo} has its own loop")
         if not 0 <= self.noise_correlation < 1:
             raise SafeSwarmError(f"noise_correlation: must be in [0, 1) (got {self.noise_correlation})")
         if self.noise_correlation and self.algo in SINGLE_AGENT:
@@ -158,8 +153,8 @@ class TrainConfig:
             raise SafeSwarmError(f"actor: {self.actor!r}; known: {', '.join(ACTORS)}")
         if self.actor != "mlp" and self.algo in SINGLE_AGENT:
             raise SafeSwarmError(f"actor: {self.actor!r} is MAPPO's; rejax's --algo {self.algo} has an MLP actor")
-        if not self.hidden or min(self.hidden) < 1:
-            raise SafeSwarmError(f"hidden: layer sizes must be >= 1 (got {list(self.hidden)})")
+        if not self.hidden or min(self.hidden) < 1 or max(self.hidden) > MAX_WIDTH:
+            raise SafeSwarmError(f"hidden: layer sizes must be in 1..{MAX_WIDTH} (got {list(self.hidden)})")
         if self.algo == "td3" and tuple(self.hidden) != TrainConfig.hidden:
             raise SafeSwarmError(f"hidden: rejax's TD3 fixes its networks at 64 x 64 (got {list(self.hidden)})")
         return self

@@ -204,11 +204,6 @@ class Course:
         return max(1, self._n(self.window))
 
     @property
-    def stage_updates(self) -> int:
-        """Scored lines of the current stage so far."""
-        return len(self._of_stage("success_rate"))
-
-    @property
     def last(self) -> bool:
         return self.index == self.stages - 1
 

@@ -158,11 +158,7 @@ def describe_plan(plan: list[curriculum.Stage], cfg: TrainConfig, every: int = 1
     end = (f"; ends earlier once {plan[-1].name} has met the gate and its success, precision and landing time "
            f"stop improving for "
            f"{cfg.patience} updates after {cfg.lr_drops} learning-rate drop(s) (x1/3 each)" if cfg.patience else "")
-    warm = ""
-    if cfg.critic_warmup and (len(plan) > 1 or cfg.init_actor):
-        which = "each stage" if cfg.init_actor else "each stage after the first"
-        warm = f"; the first {cfg.critic_warmup} updates of {which} train the fresh critic alone"
-    return f"stages: {names}{gate}{warm}; budget {cfg.updates} updates in all{end}"
+    return f"stages: {names}{gate}; budget {cfg.updates} updates in all{end}"
 
 
 class RunRecord:

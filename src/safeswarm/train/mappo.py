@@ -193,15 +193,13 @@ class MAPPO:
         return fn(key)
 
     @partial(jax.jit, static_argnums=0)
-    def _iterate_one(self, rs: RunnerState, scale: Array) -> tuple[RunnerState, dict]:
-        return self._iterate(rs, scale)
+    def _iterate_one(self, rs: RunnerState, lr_scale: Array) -> tuple[RunnerState, dict]:
+        return self._iterate(rs, lr_scale)
 
-    def iterate(self, rs: RunnerState, lr_scale: float = 1.0, actor: bool = True) -> tuple[RunnerState, dict]:
-        """One rollout and update; `lr_scale` multiplies the learning rate; `actor` False: the
-        critic alone learns, the actor's steps are computed (its optimiser state moves as ever)
-        but not applied. Both are arguments, not constants of the program, so a schedule does
-        not recompile it."""
-        scale = jnp.asarray([lr_scale, float(actor)], jnp.float32)
+    def iterate(self, rs: RunnerState, lr_scale: float = 1.0) -> tuple[RunnerState, dict]:
+        """One rollout and update; `lr_scale` multiplies the learning rate (an argument, not a
+        constant of the program, so a schedule does not recompile it)."""
+        scale = jnp.asarray(lr_scale, jnp.float32)
         if self.devices == 1:
             return self._iterate_one(rs, scale)
         if not hasattr(self, "_iterate_many"):
@@ -256,21 +254,20 @@ class MAPPO:
         (env_state, obs, *rest), traj = jax.lax.scan(step, carry, jax.random.split(key, cfg.rollout))
         return (env_state, obs, rest[0] if rest else None), traj
 
-    def _iterate(self, rs: RunnerState, scale: Array) -> tuple[RunnerState, dict]:
+    def _iterate(self, rs: RunnerState, lr_scale: Array | float = 1.0) -> tuple[RunnerState, dict]:
         key, k_roll, k_upd = jax.random.split(rs.key, 3)
         k_roll, k_upd = self._local_key(k_roll), self._local_key(k_upd)
         (env_state, obs, noise), traj = self.rollout(rs.learner, rs.env_state, rs.obs, k_roll, rs.noise)
         traj.pop("noise", None)  # a record for inspection; the learner does not read it
-        learner, metrics = self.learn(rs.learner, traj, obs, k_upd, scale[0], scale[1])
+        learner, metrics = self.learn(rs.learner, traj, obs, k_upd, lr_scale)
         return RunnerState(learner=learner, env_state=env_state, obs=obs, key=key, update=rs.update + 1,
                            noise=noise), metrics
 
     def learn(self, lr: "Learner", traj: dict, obs: Observation, k_upd: Array,
-              lr_scale: Array | float = 1.0, actor_scale: Array | float = 1.0) -> tuple["Learner", dict]:
+              lr_scale: Array | float = 1.0) -> tuple["Learner", dict]:
         """The PPO update on one rollout's trajectory (`obs`: the observation after it, for
         the bootstrap): GAE, the normalisers, `epochs` passes of minibatch steps, and the
-        rollout's metrics. `actor_scale` multiplies the actor's steps (0: the critic alone
-        learns). Pure; `bench train` times it alone."""
+        rollout's metrics. Pure; `bench train` times it alone."""
         cfg = self.cfg
         last_value = self.value(lr, obs)
         done = traj["done"][..., None]
@@ -327,9 +324,6 @@ class MAPPO:
                 grads = self._mean(grads)
                 updates, opt_state = self.tx.update(grads, opt_state, params)
                 updates = jax.tree.map(lambda u: u * lr_scale, updates)  # Adam: the same as a smaller lr
-                # Held back, not zeroed in the gradient: Adam's moments keep tracking the actor, so
-                # its first applied steps are of the usual size.
-                updates = updates.replace(actor=jax.tree.map(lambda u: u * actor_scale, updates.actor))
                 return (optax.apply_updates(params, updates), opt_state), aux
 
             return jax.lax.scan(minibatch, (params, opt_state), perm)

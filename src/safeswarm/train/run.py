@@ -106,10 +106,7 @@ def train(sc: Scenario, cfg: TrainConfig, safety: SafetyConfig | None, out: Path
     steps = history[-1]["agent_steps"] if history else 0
     with RunRecord(out, f"train {sc.name}", cfg, plan, history, start, steps, "upd", progress) as record:
         for u in range(start, end):
-            # A fresh critic (each stage after the first, or beside a start actor) learns alone
-            # first: its early advantages are noise, and the actor they steer unlearns its flight.
-            fresh = course.index > 0 or bool(cfg.init_actor)
-            rs, metrics = algo.iterate(rs, course.lr_scale, actor=not (fresh and course.stage_updates < cfg.critic_warmup))
+            rs, metrics = algo.iterate(rs, course.lr_scale)
             steps += cfg.worlds * cfg.rollout * env.n_agents
             m = {k: float(v) for k, v in jax.device_get(metrics).items()}
             m.update(record.stamp(u + 1, steps, course))
