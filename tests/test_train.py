@@ -226,6 +226,27 @@ def test_the_world_critic_values_each_drone_from_one_pass_and_resumes_exactly_on
         replace(world, algo="ippo").validate()
 
 
+def test_hidden_widths_and_gae_lambda_are_checked_for_the_learner_they_reach():
+    """--hidden and --gae-lambda set the MAPPO family's networks and advantages; rejax's TD3 has
+    fixed networks and no advantage estimate, so either is refused there, as is a width beyond
+    MAX_WIDTH or a lambda outside [0, 1]."""
+    from safeswarm.train.config import MAX_WIDTH
+
+    wide = replace(TINY, hidden=(64, 32), gae_lambda=0.98).validate()
+    from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.train.mappo import MAPPO
+
+    rs = MAPPO(LandingEnv(load("single"), 4, None, final_obs=True), wide).init(jax.random.key(0))
+    widths = [leaf.shape[-1] for leaf in jax.tree.leaves(rs.learner.params.actor) if leaf.ndim == 2]
+    assert widths[:2] == [64, 32]
+    for bad, field in [(dict(hidden=(MAX_WIDTH + 1,)), "hidden"), (dict(hidden=()), "hidden"),
+                       (dict(gae_lambda=1.5), "gae_lambda"), (dict(algo="td3", hidden=(32,)), "hidden"),
+                       (dict(algo="td3", gae_lambda=0.9), "gae_lambda")]:
+        with pytest.raises(SafeSwarmError, match=field):
+            replace(TINY, **bad).validate()
+    replace(TINY, algo="ppo", hidden=(32,), gae_lambda=0.9).validate()  # rejax's PPO takes both
+
+
 def test_the_shipped_single_policy_loads_and_lands():
     """`pretrained:single` from the installed package, on held-out episodes: it must do what its
     origin.json says it did (100 % on 1,000 episodes), here on 50."""

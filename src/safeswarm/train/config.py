@@ -155,6 +155,8 @@ class TrainConfig:
             raise SafeSwarmError(f"actor: {self.actor!r} is MAPPO's; rejax's --algo {self.algo} has an MLP actor")
         if not self.hidden or min(self.hidden) < 1 or max(self.hidden) > MAX_WIDTH:
             raise SafeSwarmError(f"hidden: layer sizes must be in 1..{MAX_WIDTH} (got {list(self.hidden)})")
+        if self.algo == "td3" and self.gae_lambda != TrainConfig.gae_lambda:
+            raise SafeSwarmError("gae_lambda: an advantage estimate of policy-gradient learners; --algo td3 has none")
         if self.algo == "td3" and tuple(self.hidden) != TrainConfig.hidden:
             raise SafeSwarmError(f"hidden: rejax's TD3 fixes its networks at 64 x 64 (got {list(self.hidden)})")
         return self
