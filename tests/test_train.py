@@ -230,12 +230,11 @@ def test_hidden_widths_and_gae_lambda_are_checked_for_the_learner_they_reach():
     """--hidden and --gae-lambda set the MAPPO family's networks and advantages; rejax's TD3 has
     fixed networks and no advantage estimate, so either is refused there, as is a width beyond
     MAX_WIDTH or a lambda outside [0, 1]."""
-    from safeswarm.train.config import MAX_WIDTH
-
-    wide = replace(TINY, hidden=(64, 32), gae_lambda=0.98).validate()
     from safeswarm.env.landing_env import LandingEnv
+    from safeswarm.train.config import MAX_WIDTH
     from safeswarm.train.mappo import MAPPO
 
+    wide = replace(TINY, hidden=(64, 32), gae_lambda=0.98).validate()
     rs = MAPPO(LandingEnv(load("single"), 4, None, final_obs=True), wide).init(jax.random.key(0))
     widths = [leaf.shape[-1] for leaf in jax.tree.leaves(rs.learner.params.actor) if leaf.ndim == 2]
     assert widths[:2] == [64, 32]

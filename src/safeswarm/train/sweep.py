@@ -24,7 +24,7 @@ from safeswarm.errors import SafeSwarmError
 from safeswarm.files import json_safe, write_text_atomic
 
 TRAIN_OPTIONS = ("lr", "epochs", "minibatches", "rollout", "worlds", "critic", "patience", "updates",
-                 "action-frame", "safety", "time-limit", "entropy", "discount", "noise-correlation")
+                 "action-frame", "safety", "time-limit", "entropy", "discount", "noise-correlation", "gae-lambda")
 """`--vary` names that are `safeswarm train` options; any other name is a scenario field (`--set`)."""
 
 
