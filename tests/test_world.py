@@ -177,6 +177,27 @@ def test_pedestrians_walk_and_keep_clear():
     assert min_gap > sc.pedestrians.radius  # pushed apart: never more than half overlapped
 
 
+def test_a_pedestrian_pressed_against_a_wall_moves_as_its_velocity_says():
+    from safeswarm.world.crowd import Crowd, crowd_step
+
+    sc = load("crowd")
+    spec, dt = sc.pedestrians, 1.0 / sc.policy_hz
+    half = jnp.asarray(sc.arena.size) / 2
+    edge = -float(half[1]) + spec.radius
+    # A row of pads beside the wall pushes it against the wall; its goal lies along the wall.
+    xs = jnp.arange(-1.0, 2.01, 0.3)
+    discs = jnp.stack([xs, jnp.full_like(xs, edge + 0.45)], -1)
+    c = Crowd(pos=jnp.array([[0.0, edge]]), vel=jnp.array([[0.6, -0.3]]), goal=jnp.array([[2.5, edge]]),
+              speed=jnp.array([1.0]), timer=jnp.zeros(1))
+    no_box = jnp.zeros((0, 2))
+    for t in range(20):
+        after = crowd_step(jax.random.key(t), c, spec, dt, half, discs, jnp.full(xs.shape, 0.15), no_box, no_box)
+        np.testing.assert_allclose(np.asarray(after.pos - c.pos), np.asarray(after.vel) * dt, atol=1e-6)
+        c = after
+    assert float(c.pos[0, 1]) == pytest.approx(edge)  # still pressed against it, sliding along
+    assert float(c.vel[0, 0]) > 0.7
+
+
 def test_pedestrians_in_open_space_walk_near_their_preferred_speed():
     base = load("static")
     sc = replace(base, pedestrians=replace(base.pedestrians, count=3)).validate()

@@ -60,6 +60,9 @@ def crowd_step(key: Array, crowd: Crowd, spec: Pedestrians, dt: float, half_size
     vmax = 1.3 * crowd.speed[:, None]
     vel = vel * jnp.minimum(1.0, vmax / jnp.maximum(jnp.linalg.norm(vel, axis=-1, keepdims=True), 1e-9))
     pos = jnp.clip(crowd.pos + vel * dt, -half_size + r, half_size - r)
+    # Its velocity is how it moved: one pressed against a wall slides along it. Kept pressing
+    # into the wall, it told every drone's filter it was walking away while it slid into them.
+    vel = (pos - crowd.pos) / dt
     timer = crowd.timer + dt
     reached = (jnp.linalg.norm(crowd.goal - pos, axis=-1) < spec.goal_tolerance) | (timer > spec.goal_timeout)
     fresh = jax.random.uniform(key, crowd.goal.shape, minval=-1.0, maxval=1.0) * (half_size - r - 0.2)
