@@ -301,3 +301,23 @@ def test_observation_noise_falls_on_what_is_measured_not_on_flags_or_absent_neig
     assert np.abs(diff[..., :ObsLayout.own]).max() > 0.01  # the drone's own state is measured
     rows = diff[..., ObsLayout.own:].reshape(diff.shape[:-1] + (-1, SOLID))
     assert np.all(rows == 0.0)  # no neighbour there, and no flag, carries any noise
+
+
+def test_a_crash_is_explained_only_by_a_slack_event_within_the_window_before_it():
+    from safeswarm.env import filter_log as fl
+
+    hz = 25
+    window = int(fl.WINDOW * hz)
+
+    def crash_after(event_steps, crash_step):
+        log = jnp.zeros((1, 1, fl.SIZE))
+        yes, no = jnp.ones((1, 1), bool), jnp.zeros((1, 1), bool)
+        for t in range(crash_step + 1):
+            log = fl.update(log, yes, no, jnp.zeros((1, 1)), yes if t in event_steps else no,
+                            yes if t == crash_step else no, jnp.array([t]), hz)
+        return bool(log[0, 0, fl.EXPLAINED])
+
+    assert crash_after({0}, window)  # an event at the episode's first step counts
+    assert not crash_after({0}, window + 1)
+    assert crash_after({5, 40}, 40 + window)
+    assert not crash_after(set(), 10)

@@ -14,17 +14,17 @@ from jax import Array
 FLOWN, CHANGED, CORRECTION, EVENTS, LAST_EVENT, EXPLAINED = range(6)
 SIZE = 6
 WINDOW = 1.0  # s
-NEVER = -1e9
 
 
 def update(log: Array, flying: Array, changed: Array, correction: Array, event: Array, crashed: Array,
            step: Array, policy_hz: int) -> Array:
     """Add one policy step: flying (B, N) before the step, crashed (B, N) during it; step (B,)."""
     f = flying.astype(log.dtype)
-    t = step[:, None].astype(log.dtype)
-    last = jnp.where(log[..., LAST_EVENT] == 0, NEVER, log[..., LAST_EVENT])  # 0: a fresh log
-    last = jnp.where(flying & event, t, last)
-    explained = crashed & (t - last <= WINDOW * policy_hz)
+    # LAST_EVENT holds the step of the latest slack event plus one: 0 is a fresh log, and an
+    # event at the episode's first step still counts.
+    t = step[:, None].astype(log.dtype) + 1
+    last = jnp.where(flying & event, t, log[..., LAST_EVENT])
+    explained = crashed & (last > 0) & (t - last <= WINDOW * policy_hz)
     return jnp.stack([
         log[..., FLOWN] + f,
         log[..., CHANGED] + f * changed,
