@@ -10,14 +10,17 @@ path from start to pad stands on it, for the drones that crashed into one and th
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
 
 from safeswarm.env import LandingEnv
+from safeswarm.errors import SafeSwarmError
 from safeswarm.evaluation.runner import run_recorded
 from safeswarm.policies import as_flown, resolve
 from safeswarm.safety import SafetyConfig
 from safeswarm.scenario import load
+from safeswarm.world import geometry as geo
 from safeswarm.world.world import CRASHED, KINDS
 
 BEFORE = (1, 6, 12, 25)  # policy steps before the contact
@@ -28,16 +31,13 @@ def pct(x) -> str:
 
 
 def nearest_obstacle(cyl: np.ndarray, box: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray]:
-    """Horizontal gap from p (2,) to the nearest static obstacle and the point of it nearest p."""
-    best = (np.inf, p)
-    for c in cyl:
-        v = p - c[:2]
-        n = max(float(np.linalg.norm(v)), 1e-9)
-        best = min(best, (n - c[2], c[:2] + v / n * c[2]), key=lambda b: b[0])
-    for b in box:
-        q = np.clip(p, b[:2] - b[2:4], b[:2] + b[2:4])
-        best = min(best, (float(np.linalg.norm(p - q)), q), key=lambda b: b[0])
-    return best
+    """Gap from the drone's centre p (3,) to the nearest static obstacle (the world's own closest
+    points) and that point's horizontal position."""
+    q = np.concatenate([np.asarray(geo.closest_on_cylinder(p, cyl[:, :2], cyl[:, 2], cyl[:, 3])),
+                        np.asarray(geo.closest_on_box(p, box[:, :2], box[:, 2:4], box[:, 4]))])
+    gaps = np.linalg.norm(q - p, axis=-1)
+    i = int(np.argmin(gaps))
+    return float(gaps[i]), q[i, :2]
 
 
 def squareness(cyl: np.ndarray, box: np.ndarray, start: np.ndarray, pad: np.ndarray) -> float | None:
@@ -55,7 +55,7 @@ def squareness(cyl: np.ndarray, box: np.ndarray, start: np.ndarray, pad: np.ndar
     return None if first is None else first[1]
 
 
-def main() -> None:
+def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("policy")
     ap.add_argument("--scenario", default="static")
@@ -63,11 +63,16 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=256)
     ap.add_argument("--seed", type=int, default=7)
     args = ap.parse_args()
-
-    sc = as_flown(load(args.scenario), args.policy)
-    env = LandingEnv(sc, args.episodes, SafetyConfig() if args.safety == "cbf" else None)
-    m, fr = run_recorded(env, resolve(args.policy, env), args.episodes, args.seed, keep=args.episodes,
-                         progress=False)
+    try:
+        if args.episodes < 1:
+            raise SafeSwarmError(f"--episodes: must be >= 1 (got {args.episodes})")
+        sc = as_flown(load(args.scenario), args.policy)
+        env = LandingEnv(sc, args.episodes, SafetyConfig() if args.safety == "cbf" else None)
+        policy = resolve(args.policy, env)
+    except SafeSwarmError as e:
+        print(f"crash_geometry: {e}", file=sys.stderr)
+        return 2
+    m, fr = run_recorded(env, policy, args.episodes, args.seed, keep=args.episodes, progress=False)
     pos, status, pad = np.asarray(fr.drone_pos), np.asarray(fr.status), np.asarray(fr.pad_pos)
     cyl, box = np.asarray(fr.cyl), np.asarray(fr.box)
     hz, half = sc.policy_hz, np.asarray(sc.arena.size) / 2
@@ -96,7 +101,7 @@ def main() -> None:
             for e, d in hits:
                 t = max(int(np.argmax(status[:, e, d] == CRASHED)) - back, 1)
                 p, vh = pos[t, e, d, :2], (pos[t, e, d, :2] - pos[t - 1, e, d, :2]) * hz
-                g, q = nearest_obstacle(cyl[e], box[e], p)
+                g, q = nearest_obstacle(cyl[e], box[e], pos[t, e, d])
                 to = (q - p) / max(float(np.linalg.norm(q - p)), 1e-9)
                 sp = float(np.linalg.norm(vh))
                 gap.append(g), speed.append(sp), cos.append(float(vh @ to) / max(sp, 1e-9))
@@ -110,7 +115,8 @@ def main() -> None:
         print(f"{label}: {len(drones)} drones, {len(sq)} with an obstacle across the straight path; its offset "
               f"over its radius, quartiles " + ("/".join(f"{v:.2f}" for v in np.percentile(sq, [25, 50, 75]))
                                                if len(sq) else "-"))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
